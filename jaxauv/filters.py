@@ -19,12 +19,14 @@ channel vectors per sample, time is the scan axis.
 from __future__ import annotations
 
 import functools
+import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from ._util import as_float, check_field, concrete_or_none
+from ._util import as_float, check_field, concrete_or_none, sincos, wrap_angle
 from .dynamics import _body_to_earth, _trig
 
 MAD_TO_SIGMA = 1.4826
@@ -299,6 +301,63 @@ def kalman_step(params: KalmanFusion, state: KalmanState, position, accel, valid
     n11 = p11 + q2 * T
     P = jnp.stack([jnp.stack([n00, n01], -1), jnp.stack([n01, n11], -1)], -2)
     return KalmanState(mean=x, cov=P), est
+
+
+class AttitudeFilter(eqx.Module):
+    """Gyro-aided attitude filter: integrate the body rates, pull towards the IMU's angles.
+
+    ``x+ = x + Ts T(phi, theta) omega`` (Fossen's Euler-rate map), then
+    ``x = x+ + K wrap(attitude - x+)``.  It is the steady-state Kalman filter
+    of a random walk driven by the gyro noise and observed through the
+    angle noise (:func:`attitude_gain`), so its error follows the gyro over
+    a tick and the angle over ~Ts/K: it removes most of the white angle noise
+    without the delay of a low-pass.  Bias and drift of the angles pass
+    through (they are slow); ``gain = 1`` is the raw IMU.
+    """
+
+    gain: jax.Array = eqx.field(converter=as_float, default=1.0)
+    """K in (0, 1]: weight of the angle reading per tick [-]."""
+    period: jax.Array = eqx.field(converter=as_float, default=0.1)
+    """Ts [s]."""
+
+    def __check_init__(self):
+        v = concrete_or_none(self.gain)
+        if v is not None and not (np.all(v > 0) and np.all(v <= 1)):
+            raise ValueError(f"attitude_filter.gain must lie in (0, 1], got {v}")
+        check_field("attitude_filter.period", self.period, unit="s", positive=True)
+
+
+def attitude_gain(angle_noise, rate_noise, period):
+    """Steady-state Kalman gain of the random-walk attitude model (1 when the angles are noiseless).
+
+    Q = (rate_noise Ts)^2 per tick, R = angle_noise^2; the prior variance
+    solves P^2 - Q P - Q R = 0 and K = P / (P + R).
+    """
+    q = (rate_noise * period) ** 2
+    r = angle_noise ** 2
+    if r == 0:
+        return 1.0
+    p = 0.5 * (q + math.sqrt(q * q + 4 * q * r))
+    return max(p / (p + r), 1e-3)
+
+
+def attitude_filter_init(params: AttitudeFilter, attitude) -> jax.Array:
+    """State: the (3,) attitude estimate, starting at the first reading [rad]."""
+    return jnp.asarray(attitude)
+
+
+def attitude_filter_step(params: AttitudeFilter, state, inputs) -> tuple[jax.Array, jax.Array]:
+    """``inputs = (attitude (3,), body rates (3,))``; returns ``(state, estimate)`` (yaw wrapped)."""
+    attitude, rates = inputs
+    (s_phi, s_th), (c_phi, c_th) = sincos(state[:2])
+    p, q, r = rates[0], rates[1], rates[2]
+    lateral = q * s_phi + r * c_phi
+    c_th = jnp.where(jnp.abs(c_th) < 1e-3, jnp.where(c_th < 0, -1e-3, 1e-3), c_th)  # never at +-90 deg here
+    euler_rates = jnp.stack([p + lateral * s_th / c_th, q * c_phi - r * s_phi, lateral / c_th])
+    pred = state + params.period.astype(state.dtype) * euler_rates
+    est = pred + params.gain.astype(state.dtype) * wrap_angle(attitude - pred)
+    est = est.at[2].set(wrap_angle(est[2]))
+    return est, est
 
 
 def accel_to_pipe(attitude, accel_body):

@@ -70,6 +70,8 @@ class IMU(eqx.Module):
     """Sample period [s] (the paper's 0.1 s loop)."""
     quantise: bool = eqx.field(static=True, default=True)
     """Round to the LSBs (hard, zero gradient); False for gradient use."""
+    reset_samples: int = eqx.field(static=True, default=1)
+    """Readings averaged at the reset (1 = the paper's single sample; n divides its error by sqrt(n))."""
 
     def __check_init__(self):
         units = {"attitude_noise": "rad", "rate_noise": "rad/s", "accel_noise": "m/s^2",
@@ -83,6 +85,8 @@ class IMU(eqx.Module):
             check_field(f"imu.{name}", getattr(self, name), unit=units[name], nonnegative=True)
         for name in ("attitude_bias", "rate_bias"):
             check_field(f"imu.{name}", getattr(self, name), unit=units[name])
+        if not isinstance(self.reset_samples, int) or self.reset_samples < 1:
+            raise ValueError(f"imu.reset_samples must be an int >= 1, got {self.reset_samples!r}")
         for name in ("attitude_lsb", "rate_lsb", "accel_lsb", "period"):
             check_field(f"imu.{name}", getattr(self, name), unit=units[name], positive=True)
 
@@ -147,7 +151,8 @@ def _dtype(x, params: IMU):
 
 
 def imu_init(params: IMU, eta0, key) -> IMUState:
-    """Reset to zero at the start: the reference is one noisy reading of the initial attitude.
+    """Reset to zero at the start: the reference is one noisy reading of the initial attitude
+    (or the mean of ``params.reset_samples`` readings taken at rest).
 
     ``eta0`` is the pose (6,) (x, y, z, phi, theta, psi) or the attitude (3,).
     """
@@ -158,7 +163,8 @@ def imu_init(params: IMU, eta0, key) -> IMUState:
         raise ValueError(f"imu_init: eta0 must be (6,) pose or (3,) attitude, got shape {eta0.shape}")
     att0 = eta0[..., 3:6] if eta0.shape[-1] == 6 else eta0
     dt = _dtype(att0, params)
-    noise = params.attitude_noise * jax.random.normal(key, att0.shape, dt)
+    # the mean of n white readings at rest: the reset error shrinks as 1/sqrt(n)
+    noise = params.attitude_noise / math.sqrt(params.reset_samples) * jax.random.normal(key, att0.shape, dt)
     ref = (att0 + noise).astype(dt)
     return IMUState(drift=jnp.zeros_like(ref), reference=ref)
 

@@ -24,15 +24,18 @@ Chain, per control tick:
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._util import as_float, check_field, wrap_angle
 from .dynamics import PlantState
-from .filters import (Hampel, HampelState, KalmanFusion, KalmanState, SlidingAverage, SlidingState,
-                      accel_to_pipe, hampel_init, hampel_step, kalman_init, kalman_step, sliding_init,
-                      sliding_step)
+from .filters import (AttitudeFilter, Hampel, HampelState, KalmanFusion, KalmanState, SlidingAverage,
+                      SlidingState, accel_to_pipe, attitude_filter_init, attitude_filter_step, attitude_gain,
+                      hampel_init, hampel_step, kalman_init, kalman_step, sliding_init, sliding_step)
 from .imu import IMU, IMUState, IMUTruth, imu_init, imu_step_with_noise, paper_imu
 from .sonar import Pipe, SonarArray, paper_sonars, triangulate, wall_distances
 
@@ -59,6 +62,8 @@ class Sensors(eqx.Module):
     hampel: Hampel
     sliding: SlidingAverage
     kalman: KalmanFusion
+    attitude_filter: AttitudeFilter
+    """Gyro-aided filter on the IMU's angles (gain 1 passes the raw angles)."""
     range_noise: jax.Array
     """White noise std on each sonar range [m]."""
     range_lsb: jax.Array
@@ -76,6 +81,8 @@ class Sensors(eqx.Module):
     sonar_every: int = eqx.field(static=True, default=1)
     """Sonar update period in control ticks."""
     estimator: str = eqx.field(static=True, default="kalman")
+    quantise: bool = eqx.field(static=True, default=True)
+    """Round the sonar ranges to ``range_lsb`` (hard, zero gradient); False for gradient use."""
 
     def __check_init__(self):
         if self.estimator not in ESTIMATORS:
@@ -95,7 +102,7 @@ def make_sensors(*, hull_radius=0.05, period=0.1, range_noise=0.002, range_lsb=0
                  dropout=0.01, spike=0.005, sound_speed_ratio=1.0, mount_offsets=None, angle_errors=None,
                  bias_correction=(0.0, 0.0), surge_noise=0.002, imu: IMU | None = None, sonar_every=1,
                  estimator="kalman", sliding_window_s=15.0, kalman_accel_noise=0.02,
-                 max_range=2.0) -> Sensors:
+                 max_range=2.0, attitude_filter=True) -> Sensors:
     """The paper's sensor set with assumed noise levels (docs/model.md lists them and why).
 
     ``mount_offsets`` (B, 3) [m] and ``angle_errors`` (B,) [rad] perturb the
@@ -106,10 +113,16 @@ def make_sensors(*, hull_radius=0.05, period=0.1, range_noise=0.002, range_lsb=0
     errors = nominal.angle_errors if angle_errors is None else as_float(angle_errors)
     true = SonarArray(angles=nominal.angles, mounts=mounts, angle_errors=errors, max_range=nominal.max_range,
                       min_range=nominal.min_range)
+    imu = paper_imu(period) if imu is None else imu
+    gain = 1.0
+    if attitude_filter:
+        # the filter's gain from the IMU's own noise figures (the yaw/pitch ones, the loop's angles)
+        gain = attitude_gain(float(np.max(np.asarray(imu.attitude_noise))),
+                             float(np.max(np.asarray(imu.rate_noise))), float(np.asarray(imu.period)))
     upper = max_range * 0.999  # a reading at max_range is the "no echo / spike" value, never accepted
     return Sensors(
         sonars=true, nominal=nominal,
-        imu=paper_imu(period) if imu is None else imu,
+        imu=imu, attitude_filter=AttitudeFilter(gain=gain, period=float(np.asarray(imu.period))),
         hampel=Hampel(lower=float(nominal.min_range), upper=upper, floor=0.01),
         sliding=SlidingAverage(window=max(1, int(round(sliding_window_s / (period * sonar_every))))),
         kalman=KalmanFusion(accel_noise_density=kalman_accel_noise, measurement_std=max(range_noise, 1e-3),
@@ -121,11 +134,23 @@ def make_sensors(*, hull_radius=0.05, period=0.1, range_noise=0.002, range_lsb=0
     )
 
 
+def without_quantisation(params: Sensors) -> Sensors:
+    """The same chain with the IMU's and the sonars' rounding off (what gradient-based tuning rolls out).
+
+    Rounding is piecewise constant: through it the closed loop is not
+    differentiable in the gains.  Tuned results are verified with the
+    quantised chain (:mod:`jaxauv.tune`).
+    """
+    return dataclasses.replace(params, quantise=False, imu=dataclasses.replace(params.imu, quantise=False))
+
+
 class SensorState(eqx.Module):
     imu: IMUState
     hampel: HampelState
     sliding: SlidingState
     kalman: KalmanState
+    attitude: jax.Array
+    """(3,) attitude filter state (absolute, the declared start added back) [rad]."""
     fix: jax.Array
     """(2,) last valid triangulated (sway, heave) [m]."""
     estimate: jax.Array
@@ -160,6 +185,7 @@ def sensors_init(params: Sensors, plant0: PlantState, pipe: Pipe, key) -> Sensor
         sliding=sliding_init(params.sliding, 2, start, dtype),
         kalman=kalman_init(params.kalman, start, accel_to_pipe(plant0.eta[3:6], plant0.nu[:3]),
                            position_std=0.01, velocity_std=0.01),
+        attitude=attitude_filter_init(params.attitude_filter, plant0.eta[3:6]),
         fix=start, estimate=start, nu_prev=plant0.nu, attitude0=plant0.eta[3:6], tick=jnp.zeros((), jnp.int32),
     )
 
@@ -195,7 +221,8 @@ def _sonar_readings(params: Sensors, pipe: Pipe, eta, noise: SensorNoise):
     true = wall_distances(pipe, params.sonars, eta)
     b = true.shape[0]
     noisy = (true + params.range_noise * noise.normals[:b]) * params.sound_speed_ratio
-    noisy = jnp.round(noisy / params.range_lsb) * params.range_lsb
+    if params.quantise:
+        noisy = jnp.round(noisy / params.range_lsb) * params.range_lsb
     dropped = noise.uniforms[:b] < params.dropout
     spiked = noise.uniforms[b:] < params.spike
     reading = jnp.where(spiked, params.sonars.max_range, noisy)
@@ -220,6 +247,7 @@ def sensors_step(params: Sensors, state: SensorState, inputs: tuple[PlantState, 
     # the IMU reads relative to its reset; the setpoints are absolute, so add the declared start back
     attitude = reading.attitude + state.attitude0
     attitude = attitude.at[2].set(wrap_angle(attitude[2]))
+    att_state, attitude = attitude_filter_step(params.attitude_filter, state.attitude, (attitude, reading.rates))
 
     ranges, echo = _sonar_readings(params, pipe, plant.eta, noise)
     due = (state.tick % params.sonar_every) == 0
@@ -246,6 +274,6 @@ def sensors_step(params: Sensors, state: SensorState, inputs: tuple[PlantState, 
         estimate = fix
     surge = nu[0] + params.surge_noise * noise.normals[-1]
     measurement = jnp.stack([surge, estimate[0], estimate[1], attitude[1], attitude[2]])
-    new = SensorState(imu=imu_state, hampel=hampel, sliding=sliding, kalman=kalman, fix=fix,
+    new = SensorState(imu=imu_state, hampel=hampel, sliding=sliding, kalman=kalman, attitude=att_state, fix=fix,
                       estimate=estimate, nu_prev=nu, attitude0=state.attitude0, tick=state.tick + 1)
     return new, (measurement.astype(nu.dtype), SensorInfo(ranges=filtered, fix=fix, fix_valid=valid))

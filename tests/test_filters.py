@@ -288,3 +288,44 @@ def test_filter_delay_subsample(x64):
     assert float(filter_delay(t, x, y, max_lag=50)) == pytest.approx(0.73, abs=0.005)
     assert float(filter_delay(t, y, x, max_lag=50)) == pytest.approx(-0.73, abs=0.005)
     assert float(jax.jit(filter_delay)(t, 3.0 * t, 3.0 * (t - 1.234))) == pytest.approx(1.234, abs=1e-9)
+
+
+def test_attitude_gain_solves_the_riccati_equation():
+    from jaxauv.filters import attitude_gain
+
+    sa, sg, ts = np.radians(0.1), np.radians(0.1), 0.1
+    k = attitude_gain(sa, sg, ts)
+    q, r = (sg * ts) ** 2, sa**2
+    p = k * r / (1 - k)  # prior variance from K = P / (P + R)
+    assert p * r / (p + r) + q == pytest.approx(p, rel=1e-9)  # P = posterior + Q
+    assert k == pytest.approx(0.095, abs=0.002)
+    assert attitude_gain(0.0, sg, ts) == 1.0  # noiseless angles: pass them through
+
+
+def test_attitude_filter_noise_and_no_lag_on_a_ramp(x64):
+    from jaxauv.filters import AttitudeFilter, attitude_filter_step, attitude_gain
+
+    sa, sg, ts, n = np.radians(0.1), np.radians(0.1), 0.1, 4000
+    k = attitude_gain(sa, sg, ts)
+    params = AttitudeFilter(gain=k, period=ts)
+    rate = np.radians(2.0)  # yaw ramps at 2 deg/s (and wraps), pitch swings +-10 deg
+    rng = np.random.default_rng(0)
+    t = np.arange(n) * ts
+    theta, theta_dot = np.radians(10) * np.sin(0.2 * t), np.radians(10) * 0.2 * np.cos(0.2 * t)
+    truth = np.stack([0 * t, theta, rate * t], axis=1)
+    # body rates (p, q, r) that give these Euler rates at roll 0 (the inverse of the filter's map)
+    body = np.stack([-rate * np.sin(theta), theta_dot, rate * np.cos(theta)], axis=1)
+    meas = truth + sa * rng.standard_normal(truth.shape)
+    gyro = body + sg * rng.standard_normal(body.shape)
+
+    def body_fn(x, inp):
+        return attitude_filter_step(params, x, inp)
+
+    # as in the sensor chain, each tick brings the angles and rates read at that tick
+    _, est = jax.lax.scan(body_fn, jnp.asarray(truth[0]), (jnp.asarray(meas), jnp.asarray(gyro)))
+    err = np.asarray(est)[200:, 1:] - truth[200:, 1:]
+    err[:, 1] = (err[:, 1] + np.pi) % (2 * np.pi) - np.pi
+    # steady-state posterior std sqrt(K R) (the Euler step's error is O(Ts^2) and negligible here)
+    assert np.std(err) == pytest.approx(np.sqrt(k) * sa, rel=0.1)
+    assert np.std(err) < 0.35 * sa  # about 3x less noise than the raw angles
+    assert abs(np.mean(err)) < 4 * np.std(err) / np.sqrt(err.size / 30)  # no lag: unbiased on a ramp
