@@ -11,6 +11,7 @@ import json
 import math
 import os
 import sys
+import warnings
 from importlib import resources
 
 import numpy as np
@@ -109,6 +110,123 @@ def cmd_evaluate(args):
           f"{metrics['controller_faults']}")
 
 
+def _start_gains(name):
+    from . import io
+
+    if name in (None, "recommended"):
+        return io.recommended_gains()
+    if name == "paper":
+        return io.paper_gains()
+    return io.load_gains(name)
+
+
+class _Progress:
+    """One status line on stderr, rewritten in place (a plain line every 10 steps when not a terminal)."""
+
+    def __init__(self, total, stream=None):
+        self.total, self.stream = total, stream or sys.stderr
+        self.tty = self.stream.isatty()
+
+    def __call__(self, step, loss, metrics, lr):
+        with warnings.catch_warnings():  # axes nobody steps are all-NaN columns
+            warnings.simplefilter("ignore", RuntimeWarning)
+            os_ = np.nanmax(np.asarray(metrics.overshoot_pct, np.float64), axis=0)
+            ts = np.nanmax(np.asarray(metrics.settling_time_s, np.float64), axis=0)
+        parts = [f"{a} OS {o:.1f}% Ts {t:.1f}s" for a, o, t in zip(AXES, os_, ts) if np.isfinite(o)]
+        width = 24
+        done = int(width * (step + 1) / self.total)
+        text = (f"[{'#' * done}{'.' * (width - done)}] {step + 1}/{self.total} loss "
+                f"{'rejected' if loss is None else f'{loss:.4g}'} lr {lr:.3g} | " + "; ".join(parts))
+        if self.tty:
+            print("\r" + text[:160], end="", file=self.stream, flush=True)
+            if step + 1 == self.total:
+                print(file=self.stream)
+        elif step % 10 == 0 or step + 1 == self.total:
+            print(text, file=self.stream, flush=True)
+
+
+def _report_rows(report):
+    rows = []
+    for i, (case, plant, seed) in enumerate(report.labels):
+        for k, axis in enumerate(AXES):
+            if np.isfinite(report.overshoot_pct[i, k]):
+                ts = report.settling_time_s[i, k]
+                rows.append({"case": case, "plant": plant, "seed": seed, "axis": axis,
+                             "overshoot_pct": float(report.overshoot_pct[i, k]),
+                             "settling_time_s": float(ts) if np.isfinite(ts) else None,
+                             "meets": bool(report.meets[i])})
+    return rows
+
+
+def _print_report(title, report):
+    print(f"{title}: {int(np.sum(report.meets))}/{len(report.meets)} batch members meet their targets "
+          f"(hard logic, sensors as in the file)")
+    for r in _report_rows(report):
+        ts = "never" if r["settling_time_s"] is None else f"{r['settling_time_s']:.2f} s"
+        print(f"  {r['case']:22s} {r['plant']:12s} seed {r['seed']!s:4s} {r['axis']:5s} "
+              f"OS {r['overshoot_pct']:6.2f} %  settle {ts:>8s}  {'ok' if r['meets'] else 'MISSED'}")
+
+
+def cmd_tune(args):
+    import jax
+
+    from . import io, plotting
+    from .simulate import simulate
+    from .tune import problem_from_spec, tune, verify
+
+    spec = io.load_tuning(args.scenario)
+    gains0 = _start_gains(args.gains)
+    from .pid import check_filter
+
+    period = float(np.asarray(spec.scenario.control_period))
+    try:
+        check_filter(gains0, period)
+    except ValueError as exc:
+        raise io.ConfigError(f"{args.gains}: N: {exc}") from None
+    steps = spec.steps if args.steps is None else args.steps
+    gmap, train, verify_batch = problem_from_spec(spec, gains0)
+    print(f"tuning {gmap.size} gains ({', '.join(spec.axes)}) over {train.size} rollouts per step, "
+          f"{steps} steps", file=sys.stderr)
+    before = verify(gains0, verify_batch)
+    result = tune(gmap, train, spec.loss, steps=steps, learning_rate=spec.learning_rate,
+                  verify_batch=verify_batch, check_every=spec.check_every, stop_at_target=spec.stop_at_target,
+                  gradient_window=spec.gradient_window_ticks, checkpoint=args.checkpoint, resume=args.resume,
+                  progress=_Progress(steps))
+    gains = result.gains
+    values = np.concatenate([np.asarray(getattr(gains, k)) for k in "PIDN"])
+    if not np.all(np.isfinite(values)):
+        raise _Fail("tuning produced non-finite gains; nothing written", EXIT_NONFINITE)
+    check_filter(gains, period)
+    _print_report("before", before)
+    _print_report("after", result.report)
+    outputs = {args.out: io.gains_json(gains)}
+    if args.plots:
+        cases = []
+        key = jax.random.key(spec.seed)
+        for name, scen, _ in spec.cases:
+            stepped = [k for k in range(len(AXES))
+                       if abs(float(np.asarray(scen.setpoint)[k]) - _initial_value(scen, k)) > 1e-9]
+            cases.append((name, stepped, simulate(spec.vehicle, gains0, scen, key=key),
+                          simulate(spec.vehicle, gains, scen, key=key)))
+        outputs[os.path.join(args.plots, "step_responses.png")] = plotting.step_responses_figure(cases)
+        outputs[os.path.join(args.plots, "loss.png")] = plotting.loss_figure(result.history)
+        summary = {"before": _report_rows(before), "after": _report_rows(result.report), "reached": result.reached,
+                   "steps": len(result.history), "free_gains": gmap.names(),
+                   "seconds": result.history[-1]["seconds"] if result.history else 0.0}
+        outputs[os.path.join(args.plots, "tuning.json")] = json.dumps(summary, indent=2, allow_nan=False) + "\n"
+        os.makedirs(args.plots, exist_ok=True)
+    for path, data in outputs.items():
+        io.atomic_write(path, data)
+    print(f"wrote {', '.join(outputs)}")
+
+
+def _initial_value(scen, k):
+    from .sensors import AXIS_STATE
+
+    field, i = AXIS_STATE[k]
+    return float(np.asarray(scen.eta0 if field == "eta" else scen.nu0)[i])
+
+
 def cmd_openloop(args):
     from .openloop import openloop_velocities, TABLE_V
     from .vehicle import paper_vehicle
@@ -152,6 +270,14 @@ def build_parser():
             s.add_argument("--out", required=True, help="output directory")
         else:
             s.add_argument("--json", action="store_true")
+    s = sub.add_parser("tune", help="tune PID gains by gradients through the closed loop, verify on the hard logic")
+    s.add_argument("--scenario", required=True, help="tuning TOML: a scenario plus [targets], [tuning], [[cases]]")
+    s.add_argument("--out", required=True, help="gains JSON to write")
+    s.add_argument("--gains", help="starting gains: JSON, 'paper' or 'recommended' (default)")
+    s.add_argument("--plots", help="directory for step_responses.png, loss.png and tuning.json")
+    s.add_argument("--steps", type=int, help="optimiser steps (default: [tuning] steps)")
+    s.add_argument("--checkpoint", help="checkpoint file (.npz), written every 10 steps")
+    s.add_argument("--resume", action="store_true", help="continue from --checkpoint if it exists")
     s = sub.add_parser("openloop", help="steady full-flow velocities (Table V)")
     s.add_argument("--coefficients", default="paper", help="Table II set")
     s.add_argument("--json", action="store_true")
@@ -164,7 +290,8 @@ def main(argv=None):
     args = build_parser().parse_args(argv)
     from .io import ConfigError
 
-    handlers = {"simulate": cmd_simulate, "evaluate": cmd_evaluate, "openloop": cmd_openloop, "jets": cmd_jets}
+    handlers = {"simulate": cmd_simulate, "evaluate": cmd_evaluate, "openloop": cmd_openloop, "jets": cmd_jets,
+                "tune": cmd_tune}
     try:
         handlers[args.command](args)
     except _Fail as exc:

@@ -66,3 +66,28 @@ def run_metrics(traj) -> dict:
     out["sonar_fix_fraction"] = float(np.mean(np.asarray(traj.fix_valid)))
     out["controller_faults"] = int(np.asarray(traj.faults))
     return out
+
+
+def bang_bang_time(vehicle, axis: str, step: float) -> float:
+    """Minimum rest-to-rest time [s] for a step of ``step`` (SI) on a rotational or lateral axis.
+
+    Full thrust of the axis's switching-table row one way, then of the
+    opposite row to stop, on the rigid body plus added mass alone: no damping,
+    no restoring moment, instant pumps.  Accelerating at a1 and braking at a2
+    covers ``step`` in ``sqrt(2 |step| (1/a1 + 1/a2))``.  It is a lower bound
+    no controller of this plant can beat (damping only slows it further).
+    """
+    from .dynamics import jet_wrench, mass_diagonal
+    from .jets import AXES, ROWS
+
+    k = AXES.index(axis)
+    dof = (0, 1, 2, 4, 5)[k]
+    letter = "XYZMN"[k]
+    table = np.asarray(vehicle.switching_table, np.float64)
+    qmax = float(np.asarray(vehicle.pumps.max_flow))
+    m = float(np.asarray(mass_diagonal(vehicle))[dof])
+    sign = 1.0 if step >= 0 else -1.0
+    push, brake = ("+", "-") if sign > 0 else ("-", "+")
+    acc = [abs(float(np.asarray(jet_wrench(vehicle, qmax * table[ROWS.index(p + letter)], 0.0))[dof])) / m
+           for p in (push, brake)]
+    return math.sqrt(2.0 * abs(step) * (1.0 / acc[0] + 1.0 / acc[1]))

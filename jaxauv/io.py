@@ -11,10 +11,12 @@ import json
 import math
 import os
 import tomllib
+import typing
 from importlib import resources
 
 import numpy as np
 
+from ._util import as_float
 from .jets import AXES
 from .pid import Gains
 from .simulate import Scenario, make_scenario
@@ -42,7 +44,7 @@ _SECTIONS: dict[str, dict[str, object]] = {
                 "sonar_period_s": None, "sonar_max_range_m": 2.0, "mount_offsets_m": None,
                 "angle_errors_deg": None, "bias_correction_m": [0.0, 0.0], "imu_attitude_noise_deg": 0.1,
                 "imu_rate_noise_dps": 0.1, "imu_accel_noise_mps2": 0.015, "imu_attitude_bias_deg": [0.0, 0.0, 0.0],
-                "imu_quantise": True, "surge_noise_mps": 0.002, "sliding_window_s": 15.0,
+                "imu_quantise": True, "imu_reset_samples": 1, "imu_drift_deg_per_sqrt_s": None, "attitude_filter": True, "surge_noise_mps": 0.002, "sliding_window_s": 15.0,
                 "kalman_accel_noise_mps2": 0.02},
     "controller": {"logic": "hard", "smoothing": 0.05, "mixer": "desaturate", "actuation": "thrust", "form": "parallel",
                    "anti_windup": True, "derivative_on_measurement": True, "output_limit": 1.0},
@@ -152,6 +154,12 @@ def _bool(path, where, value):
     return value
 
 
+def _count(path, where, value, minimum=1):
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ConfigError(f"{path}: {where}: expected an integer >= {minimum}, got {value!r}")
+    return value
+
+
 def sensors_from_table(path, t: dict, period: float, pipe_diameter: float, hull_radius: float):
     """A :class:`~jaxauv.sensors.Sensors` from a [sensors] table, or None when disabled; and the seed."""
     from .imu import IMU, paper_imu
@@ -186,7 +194,11 @@ def sensors_from_table(path, t: dict, period: float, pipe_diameter: float, hull_
               accel_noise=num("imu_accel_noise_mps2", nonnegative=True),
               attitude_bias=[math.radians(x) for x in
                              _vector(path, "[sensors] imu_attitude_bias_deg", t["imu_attitude_bias_deg"], 3)],
-              attitude_drift=base.attitude_drift, period=period, quantise=base.quantise)
+              attitude_drift=(base.attitude_drift if t["imu_drift_deg_per_sqrt_s"] is None else
+                              [math.radians(x) for x in _vector(path, "[sensors] imu_drift_deg_per_sqrt_s",
+                                                                t["imu_drift_deg_per_sqrt_s"], 3)]),
+              period=period, quantise=base.quantise,
+              reset_samples=_count(path, "[sensors] imu_reset_samples", t["imu_reset_samples"]))
     if num("sonar_max_range_m", positive=True) <= pipe_diameter:
         raise ConfigError(f"{path}: [sensors] sonar_max_range_m: {t['sonar_max_range_m']} m does not reach across "
                           f"the {pipe_diameter} m pipe")
@@ -201,7 +213,8 @@ def sensors_from_table(path, t: dict, period: float, pipe_diameter: float, hull_
         surge_noise=num("surge_noise_mps", nonnegative=True), imu=imu, sonar_every=int(round(every)),
         estimator=t["estimator"], sliding_window_s=num("sliding_window_s", positive=True),
         kalman_accel_noise=num("kalman_accel_noise_mps2", nonnegative=True),
-        max_range=num("sonar_max_range_m", positive=True))
+        max_range=num("sonar_max_range_m", positive=True),
+        attitude_filter=_bool(path, "[sensors] attitude_filter", t["attitude_filter"]))
     return sensors, seed
 
 
@@ -210,8 +223,12 @@ def scenario_from_doc(path, doc: dict) -> tuple[Vehicle, Scenario]:
     return vehicle, scenario
 
 
+#: Sections a tuning file adds to a scenario (:func:`load_tuning`); the scenario loader ignores them.
+TUNING_SECTIONS = ("targets", "tuning", "cases")
+
+
 def _scenario_and_seed(path, doc: dict):
-    s = _sections(path, doc, _SECTIONS)
+    s = _sections(path, {k: v for k, v in doc.items() if k not in TUNING_SECTIONS}, _SECTIONS)
     vehicle = vehicle_from_table(path, s["vehicle"])
     sim = s["simulation"]
     duration = _number(path, "[simulation] duration_s", sim["duration_s"], positive=True)
@@ -325,14 +342,19 @@ def _packaged(name) -> Gains:
         return gains_from_dict(f"jaxauv/data/{name}", json.load(fh))
 
 
-def save_gains(gains: Gains, path) -> None:
-    """Write gains JSON atomically (a temporary file, then a rename)."""
+def gains_json(gains: Gains, path="gains") -> str:
+    """The gains file's text; refuses non-finite gains."""
     d = gains.to_dict()
     for axis, body in d.items():
         for k, val in body.items():
             if not math.isfinite(val):
                 raise ConfigError(f"{path}: {axis}.{k}: refusing to write non-finite gain {val}")
-    atomic_write(path, json.dumps(d, indent=2) + "\n")
+    return json.dumps(d, indent=2) + "\n"
+
+
+def save_gains(gains: Gains, path) -> None:
+    """Write gains JSON atomically (a temporary file, then a rename)."""
+    atomic_write(path, gains_json(gains, path))
 
 
 def atomic_write(path, data: str | bytes) -> None:
@@ -385,3 +407,143 @@ def read_trajectory_csv(path) -> dict[str, np.ndarray]:
     if not np.all(np.isfinite(data)):
         raise ConfigError(f"{path}: non-finite value in the data")
     return {name: data[:, i] for i, name in enumerate(header)}
+
+
+# ---------------------------------------------------------------- tuning files
+
+_TUNING = {"tune": None, "steps": 300, "learning_rate": 0.05, "clip_norm": 1.0, "horizon_s": None,
+           "seeds": [0], "robust_coefficient_sets": [], "robust_settle_factor": 2.0, "robust_overshoot_pct": 15.0,
+           "aggregate": "mean", "cvar_alpha": 0.2, "margin": 0.85, "width": 1e-3, "effort_weight": 0.01,
+           "tracking_weight": 0.05, "gradient_window_s": 0.0, "check_every": 10, "stop_at_target": False}
+_TARGET_KEYS = ("overshoot_pct", "settling_time_s", "rise_time_s")
+_SETPOINT_KEYS = ("surge_mps", "sway_m", "heave_m", "pitch_deg", "yaw_deg")
+
+
+class TuningSpec(typing.NamedTuple):
+    """What a tuning file asks for, parsed and checked (see :func:`load_tuning`)."""
+
+    vehicle: Vehicle
+    scenario: Scenario
+    seed: int
+    cases: list
+    """[(name, Scenario, Targets)], the scenario's own timing; hard logic as the file says."""
+    plants: list
+    """[(name, Vehicle)]: the nominal vehicle first, then the robustness sets."""
+    axes: tuple
+    steps: int
+    learning_rate: float
+    clip_norm: float
+    horizon_ticks: int
+    gradient_window_ticks: int | None
+    seeds: tuple
+    loss: object
+    """:class:`jaxauv.tune.LossConfig`."""
+    robust_settle_factor: float
+    robust_overshoot_pct: float
+    check_every: int
+    stop_at_target: bool
+
+
+def _targets_table(path, where, body, min_clearance_default=0.0):
+    if not isinstance(body, dict):
+        raise ConfigError(f"{path}: [{where}]: expected a table of axes")
+    clearance = min_clearance_default
+    table = {}
+    for axis, keys in body.items():
+        if axis == "min_wall_clearance_m":
+            clearance = _number(path, f"[{where}] min_wall_clearance_m", keys, nonnegative=True)
+            continue
+        if axis not in AXES:
+            raise ConfigError(f"{path}: [{where}.{axis}]: unknown axis (known: {', '.join(AXES)})")
+        if not isinstance(keys, dict):
+            raise ConfigError(f"{path}: [{where}.{axis}]: expected a table of targets")
+        for k, v in keys.items():
+            if k not in _TARGET_KEYS:
+                raise _unknown(path, f"{where}.{axis}", k, _TARGET_KEYS)
+            table.setdefault(axis, {})[k] = _number(path, f"[{where}.{axis}] {k}", v, positive=True)
+    return table, clearance
+
+
+def load_tuning(path) -> TuningSpec:
+    """A tuning file: a scenario plus ``[targets.<axis>]``, ``[tuning]`` and optional ``[[cases]]``.
+
+    Each ``[[cases]]`` entry is one command of the batch: ``name``, any of the
+    ``[setpoint]`` keys (the rest default to ``[setpoint]``), optionally
+    ``current_mps`` and its own ``[cases.targets.<axis>]`` (default: the file's
+    ``[targets]``).  Without ``[[cases]]`` the batch has one case, the
+    scenario's ``[setpoint]``.  Raises :class:`ConfigError`.
+    """
+    import dataclasses
+
+    from .tune import LossConfig, Targets
+
+    doc = read_toml(path)
+    vehicle, scenario, seed = _scenario_and_seed(path, doc)
+    t = doc.get("tuning", {})
+    if not isinstance(t, dict):
+        raise ConfigError(f"{path}: tuning: expected a [tuning] table")
+    for k in t:
+        if k not in _TUNING:
+            raise _unknown(path, "tuning", k, _TUNING)
+    t = {**_TUNING, **t}
+    axes = t["tune"]
+    if not isinstance(axes, list) or not axes or any(a not in AXES for a in axes):
+        raise ConfigError(f"{path}: [tuning] tune: expected a list of axes from {', '.join(AXES)}, got {axes!r}")
+    default_targets, clearance = _targets_table(path, "targets", doc.get("targets", {}))
+    dtype = scenario.setpoint.dtype
+    sp_doc = {**_SECTIONS["setpoint"], **doc.get("setpoint", {})}
+    raw_cases = doc.get("cases", [{"name": "setpoint"}])
+    if not isinstance(raw_cases, list) or not raw_cases:
+        raise ConfigError(f"{path}: cases: expected [[cases]] tables")
+    cases = []
+    for i, c in enumerate(raw_cases):
+        where = f"cases[{i}]"
+        if not isinstance(c, dict):
+            raise ConfigError(f"{path}: {where}: expected a table")
+        for k in c:
+            if k not in _SETPOINT_KEYS + ("name", "current_mps", "targets"):
+                raise _unknown(path, where, k, _SETPOINT_KEYS + ("name", "current_mps", "targets"))
+        vals = [_number(path, f"[{where}] {k}", c.get(k, sp_doc[k])) for k in _SETPOINT_KEYS]
+        setpoint = vals[:3] + [math.radians(v) for v in vals[3:]]
+        current = (np.asarray(scenario.current) if "current_mps" not in c
+                   else _vector(path, f"[{where}] current_mps", c["current_mps"], 3))
+        table, clr = ((default_targets, clearance) if "targets" not in c
+                      else _targets_table(path, f"{where}.targets", c["targets"], clearance))
+        if not table:
+            raise ConfigError(f"{path}: [{where}] targets: no targets for this case (give [targets.<axis>])")
+        scen = dataclasses.replace(scenario, setpoint=as_float(setpoint, dtype), current=as_float(current, dtype))
+        cases.append((str(c.get("name", f"case{i}")), scen, Targets.from_dict(table, clr, dtype)))
+    plants = [("nominal", vehicle)]
+    sets = t["robust_coefficient_sets"]
+    if not isinstance(sets, list) or any(n not in COEFFICIENT_SETS for n in sets):
+        raise ConfigError(f"{path}: [tuning] robust_coefficient_sets: expected names from "
+                          f"{', '.join(COEFFICIENT_SETS)}, got {sets!r}")
+    vdoc = {**_SECTIONS["vehicle"], **doc.get("vehicle", {})}
+    for name in sets:
+        plants.append((name, vehicle_from_table(path, {**vdoc, "coefficients": name})))
+    seeds = t["seeds"]
+    if not isinstance(seeds, list) or not seeds or any(isinstance(x, bool) or not isinstance(x, int) or x < 0
+                                                       for x in seeds):
+        raise ConfigError(f"{path}: [tuning] seeds: expected a list of non-negative integers, got {seeds!r}")
+    period = float(np.asarray(scenario.control_period))
+    horizon = scenario.duration if t["horizon_s"] is None else _number(path, "[tuning] horizon_s", t["horizon_s"],
+                                                                        positive=True)
+    horizon_ticks = max(1, int(round(float(horizon) / period)))
+    window = _number(path, "[tuning] gradient_window_s", t["gradient_window_s"], nonnegative=True)
+    num = lambda k, **kw: _number(path, f"[tuning] {k}", t[k], **kw)  # noqa: E731
+    try:
+        loss = LossConfig(width=num("width", positive=True), margin=num("margin", positive=True),
+                          effort_weight=num("effort_weight", nonnegative=True),
+                          tracking_weight=num("tracking_weight", nonnegative=True),
+                          aggregate=t["aggregate"], cvar_alpha=num("cvar_alpha", positive=True))
+    except ValueError as exc:
+        raise ConfigError(f"{path}: [tuning] {str(exc).removeprefix('tuning.')}") from None
+    return TuningSpec(
+        vehicle=vehicle, scenario=scenario, seed=seed, cases=cases, plants=plants, axes=tuple(axes),
+        steps=_count(path, "[tuning] steps", t["steps"]), learning_rate=num("learning_rate", positive=True),
+        clip_norm=num("clip_norm", positive=True), horizon_ticks=horizon_ticks,
+        gradient_window_ticks=int(round(window / period)) or None, seeds=tuple(seeds), loss=loss,
+        robust_settle_factor=num("robust_settle_factor", positive=True),
+        robust_overshoot_pct=num("robust_overshoot_pct", positive=True),
+        check_every=_count(path, "[tuning] check_every", t["check_every"]),
+        stop_at_target=_bool(path, "[tuning] stop_at_target", t["stop_at_target"]))

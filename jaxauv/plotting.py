@@ -91,3 +91,51 @@ def comparison_figure(runs: dict, axes_to_plot, title="") -> bytes:
     fig.suptitle(title)
     fig.tight_layout()
     return _png(fig)
+
+
+def step_responses_figure(cases, title="") -> bytes:
+    """Before/after step responses: ``cases`` is [(label, axes, traj_before, traj_after)] (PNG bytes).
+
+    ``axes`` are the AXES indices stepped in that case; each gets a panel with
+    the true state before and after tuning and the setpoint.
+    """
+    from .jets import AXES
+    from .sensors import AXIS_STATE
+
+    plt = _plt()
+    panels = [(label, k, before, after) for label, axes, before, after in cases for k in axes]
+    fig, axs = plt.subplots(len(panels), 1, figsize=(8, 2.4 * len(panels)), squeeze=False)
+    for ax, (label, k, before, after) in zip(axs[:, 0], panels):
+        field, i = AXIS_STATE[k]
+        scale = 180.0 / np.pi if k >= 3 else 1.0
+        for traj, style, name in ((before, ":", "before"), (after, "-", "after")):
+            ax.plot(np.asarray(traj.t), np.asarray(getattr(traj, field))[:, i] * scale, style, label=name)
+        ax.plot(np.asarray(after.t), np.asarray(after.setpoint)[:, k] * scale, "k--", lw=0.8, label="setpoint")
+        unit = {"surge": "m/s", "sway": "m", "heave": "m"}.get(AXES[k], "deg")
+        ax.set_ylabel(f"{AXES[k]} [{unit}]")
+        ax.set_title(label, fontsize=9)
+        ax.grid(True, alpha=0.3)
+    axs[0, 0].legend(loc="best", fontsize=8)
+    axs[-1, 0].set_xlabel("t [s]")
+    fig.suptitle(title or "step responses before and after tuning (hard logic, sensors on)")
+    fig.tight_layout()
+    return _png(fig)
+
+
+def loss_figure(history, title="") -> bytes:
+    """Surrogate loss against optimiser step (rejected steps marked) (PNG bytes)."""
+    plt = _plt()
+    steps = [h["step"] for h in history if h["accepted"]]
+    loss = [h["loss"] for h in history if h["accepted"]]
+    bad = [h["step"] for h in history if not h["accepted"]]
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.semilogy(steps, loss, label="surrogate loss")
+    if bad:
+        ax.plot(bad, [min(loss) if loss else 1.0] * len(bad), "rx", label="rejected (non-finite)")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title or "tuning loss")
+    fig.tight_layout()
+    return _png(fig)

@@ -147,12 +147,17 @@ def trace_count() -> int:
 
 
 def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
-            vectorised: bool = False) -> Trajectory:
+            vectorised: bool = False, gradient_window: int | None = None) -> Trajectory:
     """Un-jitted closed loop (compose it inside your own jit / vmap / grad).
 
     ``vectorised=True`` selects the plant layout made for ``jax.vmap`` over many
     scenarios (several times faster batched, slower alone; same numbers, see
     :mod:`jaxauv.plant`).  :func:`simulate_batch` sets it.
+
+    ``gradient_window`` (ticks) truncates backpropagation through time: the
+    loop state is passed through ``stop_gradient`` every that many ticks, so a
+    gradient sees the sensitivity of each window to its own parameters but not
+    through earlier windows.  The forward values are unchanged.
     """
     _TRACES["rollout"] += 1
     sensors = scenario.sensors
@@ -170,8 +175,12 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
     length = vehicle.length
 
     def tick(carry, xs):
+        if gradient_window:
+            cut = xs[2] % gradient_window == 0
+            carry = jax.tree.map(lambda x: jnp.where(cut, jax.lax.stop_gradient(x), x)
+                                 if jnp.issubdtype(x.dtype, jnp.inexact) else x, carry)
         plant, ctrl, sens = carry
-        sp, noise = xs
+        sp, noise, _ = xs
         if sensors is None:
             meas, fix_valid = perfect_measurement(plant), jnp.ones((), bool)
         else:
@@ -195,7 +204,7 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
         meas0 = perfect_measurement(plant0)  # the first estimate is the declared start
     ctrl0 = controller_init(params, meas0)
     (_, ctrl, _), (eta, nu, meas, cmd, flows, pump, clearance, fix_valid) = jax.lax.scan(
-        tick, (plant0, ctrl0, sens0), (setpoints, keys))
+        tick, (plant0, ctrl0, sens0), (setpoints, keys, jnp.arange(scenario.ticks)))
     t = jnp.arange(scenario.ticks, dtype=dtype) * scenario.control_period.astype(dtype)
     return Trajectory(t=t, eta=eta, nu=nu, setpoint=setpoints, measurement=meas, command=cmd,
                       flows=flows, pump_flows=pump, wall_clearance=clearance, fix_valid=fix_valid,

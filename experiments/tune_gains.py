@@ -1,0 +1,131 @@
+"""Paper Table X in simulation: 5 deg pitch, 5 deg yaw and both, paper gains vs tuned gains.
+
+    python experiments/tune_gains.py [--json] [--tuned FILE] [--steps N] [--out FILE] [--seeds 10]
+
+Tunes the pitch and yaw gains (8 free) by gradients through the closed loop
+on ``experiments/scenarios/table10.toml`` (sensors on, three noise seeds),
+starting from the hand-tuned gains of the core issue, unless ``--tuned``
+gives a gains file to evaluate instead.  Every figure printed is measured on
+the hard switching logic with the quantised sensor chain, on the true state:
+seed 0 (the file's seed) in the table, and the median and worst over
+``--seeds`` seeds (0..n-1; the tuner saw only 0-2) below it.  The paper's
+REF column and refs [22], [23] are quoted from its Table X.  The bang-bang
+time is the model's own lower bound (jaxauv.evaluate.bang_bang_time).
+"""
+
+import argparse
+import json
+import math
+import os
+import time
+
+import numpy as np
+
+from jaxauv import io
+from jaxauv.evaluate import bang_bang_time
+from jaxauv.tune import make_batch, problem_from_spec, tune, verify
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+SCENARIO = os.path.join(HERE, "scenarios", "table10.toml")
+HAND = os.path.join(HERE, "gains", "hand_tuned.json")
+
+# Paper Table X: criterion -> (pitch REF, [22], [23], yaw REF, [22], [23])
+TABLE_X = {
+    "target_deg": (5, 0, 0, -5, 0, 0),
+    "settling_time_s": (12, 2.3, 5.4, 12, 1.5, 23),
+    "overshoot_deg": (0.6, 2.6, -5, -1.5, 1.2, -3.3),
+    "rise_time_s": (8, 1, 2.5, 5.3, 0.8, 5.2),
+    "initial_deg": (-1, -10, 13, 0, 5, -8),
+    "overshoot_pct": (10, 26.5, 38.5, 30, 24, 41),
+}
+
+
+def _row(rep, i, k):
+    ts, os_, tr = rep.settling_time_s[i, k], rep.overshoot_pct[i, k], rep.rise_time_s[i, k]
+    f = lambda x: None if not np.isfinite(x) else float(x)  # noqa: E731
+    return {"settling_time_s": f(ts), "overshoot_pct": f(os_), "overshoot_deg": f(os_ / 100 * 5.0),
+            "rise_time_s": f(tr), "initial_deg": 0.0, "target_deg": 5.0}
+
+
+def summarise(rep, n_cases, n_seeds):
+    """Per case and stepped axis: seed-0 metrics, median and worst over the seeds, pass count."""
+    out = {}
+    for c in range(n_cases):
+        idx = [c * n_seeds + s for s in range(n_seeds)]
+        case = rep.labels[idx[0]][0]
+        axes = [k for k in range(5) if np.isfinite(rep.overshoot_pct[idx[0], k])]
+        entry = {}
+        for k in axes:
+            ts = np.nan_to_num(rep.settling_time_s[idx, k], nan=np.inf)
+            os_ = rep.overshoot_pct[idx, k]
+            name = ("surge", "sway", "heave", "pitch", "yaw")[k]
+            entry[name] = {"seed0": _row(rep, idx[0], k),
+                           "settling_time_s_median": float(np.median(ts)), "settling_time_s_worst": float(np.max(ts)),
+                           "overshoot_pct_median": float(np.median(os_)), "overshoot_pct_worst": float(np.max(os_))}
+        entry["seeds_meeting_targets"] = int(np.sum(rep.meets[idx]))
+        out[case] = entry
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--tuned", help="evaluate this gains file instead of tuning")
+    ap.add_argument("--steps", type=int, help="optimiser steps (default: the file's)")
+    ap.add_argument("--out", help="write the tuned gains here")
+    ap.add_argument("--seeds", type=int, default=10, help="evaluation seeds 0..n-1")
+    args = ap.parse_args()
+
+    spec = io.load_tuning(SCENARIO)
+    hand, paper = io.load_gains(HAND), io.paper_gains()
+    tuning = None
+    if args.tuned:
+        tuned = io.load_gains(args.tuned)
+    else:
+        gmap, train, verify_batch = problem_from_spec(spec, hand)
+        t0 = time.perf_counter()
+        res = tune(gmap, train, spec.loss, steps=args.steps or spec.steps, learning_rate=spec.learning_rate,
+                   verify_batch=verify_batch, check_every=spec.check_every)
+        tuned = res.gains
+        tuning = {"wall_s": time.perf_counter() - t0, "steps": len(res.history),
+                  "reached": None if res.reached is None else {k: v for k, v in res.reached.items() if k != "theta"}}
+        if args.out:
+            io.save_gains(tuned, args.out)
+
+    batch = make_batch(spec.cases, spec.plants[:1], range(args.seeds))
+    results = {name: summarise(verify(g, batch), len(spec.cases), args.seeds)
+               for name, g in (("paper", paper), ("hand_tuned", hand), ("tuned", tuned))}
+    bb = {axis: bang_bang_time(spec.vehicle, axis, math.radians(5.0)) for axis in ("pitch", "yaw")}
+    doc = {"results": results, "bang_bang_time_s": bb, "table_x": TABLE_X, "tuning": tuning,
+           "tuned_gains": tuned.to_dict(), "seeds": args.seeds}
+    if args.json:
+        print(json.dumps(doc, allow_nan=False))
+        return
+    single = {"pitch": "pitch 5 deg", "yaw": "yaw 5 deg"}
+    print("Table X, simulated (hard logic, sensors on, seed 0; paper columns quoted):")
+    head = f"{'criterion':18s} {'REF':>6s} {'[22]':>6s} {'[23]':>6s} {'paperG':>7s} {'hand':>7s} {'tuned':>7s}"
+    for j, axis in enumerate(("pitch", "yaw")):
+        print(f"\n{axis.upper()}\n{head}")
+        for crit, vals in TABLE_X.items():
+            sims = []
+            for g in ("paper", "hand_tuned", "tuned"):
+                v = results[g][single[axis]][axis]["seed0"][crit]
+                sims.append("  never" if v is None else f"{v:7.2f}")
+            print(f"{crit:18s} {vals[3 * j]:6.1f} {vals[3 * j + 1]:6.1f} {vals[3 * j + 2]:6.1f} " + " ".join(sims))
+        t = results["tuned"][single[axis]][axis]
+        print(f"bang-bang minimum {bb[axis]:.2f} s; tuned settles in {t['seed0']['settling_time_s'] or float('nan'):.2f} s "
+              f"= {(t['seed0']['settling_time_s'] or float('nan')) / bb[axis]:.2f}x it")
+    print(f"\nOver {args.seeds} noise seeds (median / worst; tuner saw seeds 0-2):")
+    for g in ("paper", "hand_tuned", "tuned"):
+        for case, entry in results[g].items():
+            parts = [f"{a} Ts {e['settling_time_s_median']:.2f}/{e['settling_time_s_worst']:.2f} s "
+                     f"OS {e['overshoot_pct_median']:.1f}/{e['overshoot_pct_worst']:.1f} %"
+                     for a, e in entry.items() if a != "seeds_meeting_targets"]
+            print(f"  {g:10s} {case:18s} {'; '.join(parts)}  [{entry['seeds_meeting_targets']}/{args.seeds} meet]")
+    if tuning:
+        print(f"\ntuning: {tuning['steps']} steps in {tuning['wall_s']:.0f} s (incl. compile); first met all "
+              f"targets on seeds 0-2: {tuning['reached']}")
+
+
+if __name__ == "__main__":
+    main()

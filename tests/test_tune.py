@@ -1,0 +1,209 @@
+"""Gradient-based tuning: exact gradients (vs central differences in float64), the gain
+parameterisation, the optimiser's NaN guard and checkpoint/resume, hard-logic verification."""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxauv
+from jaxauv import io
+from jaxauv.metrics import step_info
+from jaxauv.simulate import make_scenario, simulate
+from jaxauv.tune import (NTS_MAX, GainMap, LossConfig, Targets, aggregate, batch_loss, for_gradients,
+                         load_checkpoint, make_batch, optimise, verify)
+
+PITCH5 = (0.0, 0.0, 0.0, math.radians(5.0), 0.0)
+
+
+def _problem(dtype, duration=3.0, sensors=None):
+    vehicle = jaxauv.paper_vehicle()
+    scen = make_scenario(PITCH5, duration=duration, logic="smooth", sensors=sensors, pipe_diameter=0.8,
+                         dtype=dtype)
+    # tight targets so that every hinge is active and carries gradient
+    targets = Targets.from_dict({"pitch": {"overshoot_pct": 0.5, "settling_time_s": 0.5, "rise_time_s": 0.5}},
+                                dtype=dtype)
+    return vehicle, scen, targets
+
+
+def test_loss_gradient_matches_central_differences_for_gains_and_coefficients(x64):
+    vehicle, scen, targets = _problem(jnp.float64)
+    gmap = GainMap.for_axes(io.recommended_gains(), ["pitch", "yaw"], 0.1)
+    gmap = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64) if eqx.is_inexact_array(x) else x, gmap)
+    cfg = LossConfig(width=1e-2)
+
+    def loss(theta, log_coeffs):
+        # the pitch coefficients that shape this response: M_qq and the strip-theory M_qdot
+        v = eqx.tree_at(lambda v: (v.hydro.M_qq, v.hydro.M_qdot), vehicle,
+                        (-jnp.exp(log_coeffs[0]), -jnp.exp(log_coeffs[1])))
+        batch = make_batch([("pitch", scen, targets)], [("paper", v)], [0])
+        return batch_loss(theta, gmap, batch, cfg)[0]
+
+    theta = gmap.theta0()
+    c0 = jnp.log(jnp.abs(jnp.stack([vehicle.hydro.M_qq, vehicle.hydro.M_qdot]).astype(jnp.float64)))
+    g_theta, g_c = jax.jit(jax.grad(loss, argnums=(0, 1)))(theta, c0)
+    f = jax.jit(loss)
+    assert float(f(theta, c0)) > 0.1  # the hinges are active
+
+    def central(x, i, fn, h=1e-5):
+        e = jnp.zeros_like(x).at[i].set(h)
+        return (float(fn(x + e)) - float(fn(x - e))) / (2 * h)
+
+    fd_theta = np.array([central(theta, i, lambda th: f(th, c0)) for i in range(theta.size)])
+    fd_c = np.array([central(c0, i, lambda c: f(theta, c)) for i in range(c0.size)])
+    for g, fd in ((np.asarray(g_theta), fd_theta), (np.asarray(g_c), fd_c)):
+        assert np.linalg.norm(g - fd) / np.linalg.norm(fd) < 1e-4, (g, fd)
+    # pitch gains matter, yaw gains do not touch a pure pitch step at first order
+    assert np.all(np.abs(fd_theta[:4]) > 1e-4) and np.all(np.abs(np.asarray(g_c)) > 1e-4)
+
+
+def test_gain_map_round_trip_and_filter_range():
+    base = io.recommended_gains()
+    gmap = GainMap.for_axes(base, ["heave", "yaw"], 0.1)
+    assert gmap.size == 8 and gmap.names()[:2] == ["heave.P", "heave.I"]
+    g = gmap.gains(gmap.theta0())
+    for k in "PDN":
+        np.testing.assert_allclose(np.asarray(getattr(g, k)), np.asarray(getattr(base, k)), rtol=1e-5)
+    # a free integral gain of 0 (heave) starts at the floor, fixed axes keep theirs exactly
+    assert float(g.I[2]) == pytest.approx(1e-3, rel=1e-5) and float(g.I[0]) == float(base.I[0])
+    n_index = [j for j, (g, _) in enumerate(gmap.free) if g == "N"]
+    for extreme in (-1e3, 1e3):
+        n_ts = np.asarray(gmap.gains(gmap.theta0().at[jnp.asarray(n_index)].set(extreme)).N) * 0.1
+        assert np.all(n_ts <= NTS_MAX + 1e-6) and np.all(n_ts > 0)
+    with pytest.raises(ValueError, match="unknown axis"):
+        GainMap.for_axes(base, ["roll"], 0.1)
+
+
+def test_aggregates():
+    x = jnp.arange(10.0)
+    assert float(aggregate(x, LossConfig(aggregate="mean"))) == 4.5
+    assert float(aggregate(x, LossConfig(aggregate="max"))) == 9.0
+    assert float(aggregate(x, LossConfig(aggregate="cvar", cvar_alpha=0.2))) == 8.5  # mean of the worst 2
+
+
+def _toy(theta):
+    # minimum at 3, but the loss is undefined (NaN) beyond 1.5 in the first coordinate
+    loss = jnp.sum((theta - 3.0) ** 2)
+    return jnp.where(theta[0] > 1.5, jnp.nan, loss), None
+
+
+def test_nan_guard_rejects_bad_steps_and_never_keeps_them():
+    vg = jax.value_and_grad(_toy, has_aux=True)
+    final, history, _ = optimise(vg, jnp.zeros(2), steps=60, learning_rate=0.5)
+    rejected = [h for h in history if not h["accepted"]]
+    assert rejected, "the optimiser should have stepped into the NaN region"
+    assert all(np.isfinite(_toy(jnp.asarray(h["theta"]))[0]) for h in history)
+    assert history[-1]["learning_rate"] < 0.5 * 0.5 ** (len(rejected) - 1) + 1e-12
+    assert np.isfinite(final).all() and final[0] <= 1.5
+    assert float(_toy(jnp.asarray(final))[0]) <= 0.25 * float(_toy(jnp.zeros(2))[0]) + 1e-3  # it still made progress
+
+
+def test_checkpoint_resume_continues_the_same_run(tmp_path):
+    vg = jax.value_and_grad(lambda th: (jnp.sum((th - jnp.arange(3.0)) ** 2 * jnp.arange(1.0, 4.0)), None),
+                            has_aux=True)
+    straight, h_straight, _ = optimise(vg, jnp.zeros(3), steps=12, learning_rate=0.1)
+    ck = str(tmp_path / "ck.npz")
+    optimise(vg, jnp.zeros(3), steps=7, learning_rate=0.1, checkpoint=ck, checkpoint_every=7)
+    step = load_checkpoint(ck, jnp.zeros(3), _adam_state_like())[2]
+    assert step == 6  # the state before the 7th step, whose result had not been evaluated
+    resumed, h_resumed, _ = optimise(vg, jnp.zeros(3), steps=12, learning_rate=0.1, checkpoint=ck, resume=True)
+    assert len(h_resumed) == 12
+    np.testing.assert_allclose(resumed, straight, rtol=1e-6)
+    np.testing.assert_allclose([h["loss"] for h in h_resumed], [h["loss"] for h in h_straight], rtol=1e-6)
+    with pytest.raises(ValueError, match="different tuning problem"):
+        optimise(vg, jnp.zeros(4), steps=12, checkpoint=ck, resume=True)
+
+
+def _adam_state_like():
+    from jaxauv.tune import adam_with_clipping
+
+    return adam_with_clipping(0.1).init(jnp.zeros(3))
+
+
+def test_verify_uses_hard_logic_and_step_info():
+    vehicle = jaxauv.paper_vehicle()
+    gains = io.recommended_gains()
+    hard = make_scenario(PITCH5, duration=8.0, pipe_diameter=0.8)
+    ok = Targets.from_dict({"pitch": {"overshoot_pct": 50.0, "settling_time_s": 7.9}})
+    too_tight = Targets.from_dict({"pitch": {"settling_time_s": 0.5}})
+    batch = make_batch([("ok", hard, ok), ("tight", hard, too_tight)], [("paper", vehicle)], [0])
+    rep = verify(gains, batch)
+    s = step_info(*(lambda tr: (tr.t, tr.eta[:, 4], 0.0, math.radians(5.0)))(simulate(vehicle, gains, hard)))
+    assert rep.settling_time_s[0, 3] == pytest.approx(float(s.settling_time), rel=1e-5)
+    assert rep.overshoot_pct[0, 3] == pytest.approx(float(s.overshoot), rel=1e-4, abs=1e-4)
+    assert np.isnan(rep.overshoot_pct[0, :3]).all()  # axes without a step
+    assert list(rep.meets) == [True, False]
+    # the differentiated rollout is the smooth one without sensor rounding
+    assert for_gradients(hard).logic == "smooth" and hard.logic == "hard"
+
+
+TUNE_TOML = """
+[environment]
+pipe_diameter_m = 0.8
+[sensors]
+enabled = false
+[simulation]
+duration_s = 2.0
+[setpoint]
+pitch_deg = 5.0
+[targets.pitch]
+overshoot_pct = 5.0
+settling_time_s = 1.0
+[tuning]
+tune = ["pitch"]
+steps = 3
+check_every = 2
+"""
+
+
+def test_cli_tune_writes_gains_figures_and_report(tmp_path, capsys):
+    from jaxauv.cli import main
+
+    path = tmp_path / "t.toml"
+    path.write_text(TUNE_TOML)
+    out, plots = tmp_path / "gains.json", tmp_path / "plots"
+    assert main(["tune", "--scenario", str(path), "--out", str(out), "--plots", str(plots)]) == 0
+    tuned = io.load_gains(str(out))
+    base = io.recommended_gains()
+    np.testing.assert_array_equal(np.asarray(tuned.P)[:3], np.asarray(base.P)[:3])  # only pitch was free
+    assert float(tuned.P[3]) != float(base.P[3])
+    assert {p.name for p in plots.iterdir()} == {"step_responses.png", "loss.png", "tuning.json"}
+    import json
+
+    report = json.loads((plots / "tuning.json").read_text())
+    assert report["steps"] == 3 and report["free_gains"] == ["pitch.P", "pitch.I", "pitch.D", "pitch.N"]
+    assert report["after"][0]["axis"] == "pitch" and "after:" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("edit, key", [
+    ('tune = ["pitch"]', 'tune = ["roll"]'),
+    ("steps = 3", "steps = 0"),
+    ("settling_time_s = 1.0", "settling_time_s = -1.0"),
+    ("[tuning]", "[tuning]\nwobble = 1"),
+    ("[targets.pitch]", "[targets.rol]"),
+])
+def test_cli_tune_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, edit, key):
+    from jaxauv.cli import main
+
+    path = tmp_path / "t.toml"
+    path.write_text(TUNE_TOML.replace(*(edit, key)))
+    out = tmp_path / "gains.json"
+    assert main(["tune", "--scenario", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("jaxauv: error: ") and str(path) in err and "\n" not in err
+    assert not out.exists()
+
+
+def test_imu_reset_average_shrinks_the_offset():
+    from jaxauv.imu import IMU, imu_init
+
+    keys = jax.random.split(jax.random.key(3), 4000)
+    for n in (1, 16):
+        imu = IMU(attitude_noise=0.01, reset_samples=n)
+        ref = jax.vmap(lambda k: imu_init(imu, jnp.zeros(3), k).reference)(keys)
+        assert float(jnp.std(ref)) == pytest.approx(0.01 / np.sqrt(n), rel=0.05)
+    with pytest.raises(ValueError, match="reset_samples"):
+        IMU(reset_samples=0)
