@@ -414,7 +414,7 @@ def read_trajectory_csv(path) -> dict[str, np.ndarray]:
 _TUNING = {"tune": None, "steps": 300, "learning_rate": 0.05, "clip_norm": 1.0, "horizon_s": None,
            "seeds": [0], "robust_coefficient_sets": [], "robust_settle_factor": 2.0, "robust_overshoot_pct": 15.0,
            "aggregate": "mean", "cvar_alpha": 0.2, "margin": 0.85, "width": 1e-3, "effort_weight": 0.01,
-           "tracking_weight": 0.05, "gradient_window_s": 0.0, "check_every": 10, "stop_at_target": False}
+           "tracking_weight": 0.05, "hold_weight": 0.01, "gradient_window_s": 0.0, "check_every": 10, "stop_at_target": False}
 _TARGET_KEYS = ("overshoot_pct", "settling_time_s", "rise_time_s")
 _SETPOINT_KEYS = ("surge_mps", "sway_m", "heave_m", "pitch_deg", "yaw_deg")
 
@@ -535,6 +535,7 @@ def load_tuning(path) -> TuningSpec:
         loss = LossConfig(width=num("width", positive=True), margin=num("margin", positive=True),
                           effort_weight=num("effort_weight", nonnegative=True),
                           tracking_weight=num("tracking_weight", nonnegative=True),
+                          hold_weight=num("hold_weight", nonnegative=True),
                           aggregate=t["aggregate"], cvar_alpha=num("cvar_alpha", positive=True))
     except ValueError as exc:
         raise ConfigError(f"{path}: [tuning] {str(exc).removeprefix('tuning.')}") from None

@@ -47,6 +47,9 @@ NTS_MAX = 1.9
 I_FLOOR = 1e-3
 """A free integral gain that starts at 0 starts here (log-parameterised) [1/(unit s)]."""
 STEP_TOL = 1e-9
+HOLD_SCALE = (0.01, 0.005, 0.005, math.radians(0.5), math.radians(0.5))
+"""Error per axis (AXES order, SI) that costs ``hold_weight`` on an axis a case does not step:
+1 cm/s, 5 mm, 0.5 deg.  Without it the tuner let surge drift with the current (less Munk moment)."""
 
 
 class Targets(eqx.Module):
@@ -94,6 +97,8 @@ class LossConfig:
     """Weight of the mean |error| / |step| of stepped axes (dense gradient where hinges are flat) [-]."""
     wall_weight: float = 10.0
     """Weight of the wall-clearance hinge [-]."""
+    hold_weight: float = 0.01
+    """Weight of the mean |error| / HOLD_SCALE of the axes a case does not step (they must stay put) [-]."""
     aggregate: str = "mean"
     """How batch members combine: mean | cvar | max."""
     cvar_alpha: float = 0.2
@@ -143,7 +148,8 @@ def case_loss(traj, targets: Targets, cfg: LossConfig):
            + _hinge(soft.rise_time, m * targets.rise_time_s, targets.rise_time_s))
     step = jnp.where(stepped, yf - y0, 1.0)
     tracking = jnp.mean(jnp.abs((y - traj.setpoint) / step), axis=0)
-    per_axis = jnp.where(stepped, pen + cfg.tracking_weight * tracking, 0.0)
+    hold = jnp.mean(jnp.abs(y - traj.setpoint), axis=0) / jnp.asarray(HOLD_SCALE, y.dtype)
+    per_axis = jnp.where(stepped, pen + cfg.tracking_weight * tracking, cfg.hold_weight * hold)
     clearance = soft_min(traj.wall_clearance, 1e-3)
     wall = jnp.square(jnp.maximum(targets.min_clearance_m + 0.01 - clearance, 0.0) / 0.01)
     effort = control_effort(traj.command)

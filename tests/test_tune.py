@@ -207,3 +207,22 @@ def test_imu_reset_average_shrinks_the_offset():
         assert float(jnp.std(ref)) == pytest.approx(0.01 / np.sqrt(n), rel=0.05)
     with pytest.raises(ValueError, match="reset_samples"):
         IMU(reset_samples=0)
+
+
+def test_truncated_backpropagation_keeps_values_and_cuts_gradients():
+    from jaxauv.simulate import rollout
+
+    vehicle = jaxauv.paper_vehicle()
+    scen = make_scenario(PITCH5, duration=1.2, logic="smooth", pipe_diameter=0.8)
+    base = io.recommended_gains()
+
+    def pitch_sum(p, window):
+        g = eqx.tree_at(lambda g: g.P, base, p)
+        return jnp.sum(rollout(vehicle, g, scen, gradient_window=window).eta[:, 4])
+
+    full = jax.jit(jax.value_and_grad(lambda p: pitch_sum(p, None)))(base.P)
+    cut = jax.jit(jax.value_and_grad(lambda p: pitch_sum(p, 4)))(base.P)
+    assert float(cut[0]) == float(full[0])  # forward values unchanged
+    assert np.all(np.isfinite(np.asarray(cut[1])))
+    # later windows no longer see how the gains moved the state at their start: a smaller sensitivity
+    assert 0 < abs(float(cut[1][3])) < abs(float(full[1][3]))
