@@ -21,30 +21,46 @@ from .vehicle import Vehicle
 GEOMETRY_KEYS = ("A_1_m2", "A_7_m2", "L_J_m")
 
 
-def levenberg_marquardt(residual, x0, *, iterations=12, damping=1e-3):
+def levenberg_marquardt(residual, x0, *, iterations=12, damping=1e-3, linearise=None, solve=None, rtol=0.0):
     """Minimise ``|residual(x)|^2`` by Levenberg-Marquardt with the Jacobian from ``jax.jacfwd``.
 
     Few parameters and a residual that is a whole simulation: forward mode (one
     tangent per parameter) is the cheap Jacobian here.  Marquardt's diagonal
     scaling (plus 1e-12, so a parameter the data do not touch stays put) makes
     the step unit-free.  Returns ``(x, cost_history)``.
+
+    A problem with structure may pass ``linearise(x) -> (r, jac)`` (then
+    ``residual`` is unused) and ``solve(jac, r, lam) -> step``, the damped
+    Gauss-Newton step with the same Marquardt scaling (:func:`fit_coefficients`
+    does, for its block-sparse Jacobian).  ``rtol`` > 0 stops once a step
+    changes the cost by less than that fraction (up or down): converged.
     """
-    res_and_jac = jax.jit(lambda x: (residual(x), jax.jacfwd(residual)(x)))
+    if linearise is None:
+        linearise = jax.jit(lambda x: (residual(x), jax.jacfwd(residual)(x)))
+    solve = _dense_step if solve is None else solve
     x = x0
-    r, J = res_and_jac(x)
+    r, J = linearise(x)
     cost, lam = float(r @ r), damping
     history = [cost]
     for _ in range(iterations):
-        A = J.T @ J
-        step = -jnp.linalg.solve(A + lam * jnp.diag(jnp.diag(A) + 1e-12), J.T @ r)
-        r_new, J_new = res_and_jac(x + step)
+        step = solve(J, r, lam)
+        r_new, J_new = linearise(x + step)
         cost_new = float(r_new @ r_new)
+        converged = abs(cost - cost_new) < rtol * cost  # no progress left either way
         if np.isfinite(cost_new) and cost_new < cost:
             x, r, J, cost, lam = x + step, r_new, J_new, cost_new, lam * 0.3
         else:
             lam *= 10.0
         history.append(cost)
+        if converged:
+            break
     return x, history
+
+
+@jax.jit
+def _dense_step(J, r, lam):
+    A = J.T @ J
+    return -jnp.linalg.solve(A + lam * jnp.diag(jnp.diag(A) + 1e-12), J.T @ r)
 
 
 def with_geometry(vehicle: Vehicle, area_side, area_surge, lever) -> Vehicle:
