@@ -5,17 +5,28 @@ lever L_J to the open-loop steady velocities of Table V.  It solves the
 least-squares problem on relative errors in log-parameters with
 Levenberg-Marquardt, the Jacobian coming from ``jax.jacfwd`` through the
 open-loop rollouts (three tangents, one forward pass each).
+
+:func:`fit_coefficients` fits the Table II coefficients (and optionally the
+same jet geometry) to logged trajectories in the ``trajectory.csv`` format, by
+multiple shooting: the log is cut into short windows, each window's initial
+state is estimated along with the coefficients, and the logged pump flows are
+replayed through the plant (see docs/model.md, "Identification from logs").
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._util import wrap_angle
+from .dynamics import PlantInput, PlantState, derivatives, plant_constants
+from .integrator import rk4_step_rolled
 from .openloop import TABLE_V, openloop_velocities
-from .vehicle import Vehicle
+from .vehicle import TABLE_II_NAMES, Vehicle
 
 #: Names of the jet-geometry parameters, as the scenario's [vehicle] keys take them.
 GEOMETRY_KEYS = ("A_1_m2", "A_7_m2", "L_J_m")
@@ -89,3 +100,394 @@ def fit_jet_geometry(vehicle: Vehicle, targets=TABLE_V, *, initial=(2.0e-5, 1.4e
     history = list(enumerate(costs))
     p = np.exp(np.asarray(logp, np.float64))
     return dict(zip(GEOMETRY_KEYS, (float(x) for x in p))), history
+
+
+# --- Table II coefficients (and jet geometry) from logged trajectories ---------------------------------
+
+#: The logged channels the fit compares, in state order (eta, then nu): the trajectory.csv columns.
+CHANNELS = ("x_m", "y_m", "z_m", "roll_deg", "pitch_deg", "yaw_deg", "u_mps", "v_mps", "w_mps",
+            "p_dps", "q_dps", "r_dps")
+_FLOW_COLUMNS = tuple(f"Q{i}_lps" for i in range(1, 8))
+_ANGLES = slice(3, 6)
+#: Smallest per-channel noise level the weights assume [SI], so a noiseless channel cannot dominate.
+NOISE_FLOOR = 1e-6
+
+
+@dataclasses.dataclass(frozen=True)
+class LogData:
+    """One log in SI units, validated: what :func:`fit_coefficients` needs from a ``trajectory.csv``."""
+
+    states: np.ndarray
+    """(N, 12) eta then nu at the start of each tick [m, rad, m/s, rad/s]."""
+    flows: np.ndarray
+    """(N, 7) pump flows delivered at the start of each tick [m^3/s]."""
+    period: float
+    """Sample period of the log [s]."""
+    source: str = "log"
+    """Name used in error messages (the file)."""
+
+
+def log_data(columns, *, source="log") -> LogData:
+    """A :class:`LogData` from the columns ``io.read_trajectory_csv`` returns (file units: degrees, L/s).
+
+    Raises ``ValueError`` whose message is ``source: column: what is wrong``.
+    """
+    for name in ("t_s",) + CHANNELS + _FLOW_COLUMNS:
+        if name not in columns:
+            raise ValueError(f"{source}: {name}: missing column")
+    col = {name: np.asarray(columns[name], np.float64).ravel() for name in ("t_s",) + CHANNELS + _FLOW_COLUMNS}
+    n = col["t_s"].size
+    for name, values in col.items():
+        if values.size != n:
+            raise ValueError(f"{source}: {name}: {values.size} values, t_s has {n}")
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"{source}: {name}: non-finite value")
+    if n < 3:
+        raise ValueError(f"{source}: t_s: {n} samples; a fit needs at least 3")
+    steps = np.diff(col["t_s"])
+    period = float(np.median(steps))
+    if not period > 0 or np.max(np.abs(steps - period)) > 1e-6 * period + 1e-9:
+        raise ValueError(f"{source}: t_s: samples must be evenly spaced in time (steps from {steps.min():.6g} "
+                         f"to {steps.max():.6g} s)")
+    for name in _FLOW_COLUMNS:
+        if np.min(col[name]) < -1e-9:
+            raise ValueError(f"{source}: {name}: negative pump flow {np.min(col[name])} L/s")
+    states = np.stack([col[c] for c in CHANNELS], axis=1)
+    states[:, 3:6] = np.radians(states[:, 3:6])
+    states[:, 9:12] = np.radians(states[:, 9:12])
+    flows = np.stack([col[c] for c in _FLOW_COLUMNS], axis=1) * 1e-3
+    return LogData(states=states, flows=flows, period=period, source=source)
+
+
+def noise_levels(states) -> np.ndarray:
+    """(12,) white-noise standard deviation of each channel, estimated from its second differences.
+
+    For white noise of deviation s on a signal that is smooth at the sample
+    rate, x[k+1] - 2 x[k] + x[k-1] has deviation s sqrt(6); the median absolute
+    deviation (times 1.4826) makes the estimate ignore the few samples where
+    the pumps switch.  Floored at :data:`NOISE_FLOOR`.
+    """
+    x = np.asarray(states, np.float64)
+    d2 = x[2:] - 2.0 * x[1:-1] + x[:-2]
+    d2[:, _ANGLES] = np.angle(np.exp(1j * d2[:, _ANGLES]))
+    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
+    return np.maximum(1.4826 * mad / np.sqrt(6.0), NOISE_FLOOR)
+
+
+def _substeps(period, dt):
+    n = max(1, int(np.ceil(period / dt - 1e-9)))
+    return n, period / n
+
+
+def commanded_flows(flows, vehicle: Vehicle, period, dt=0.05):
+    """(N-1, 7) commanded flows [m^3/s] that take each logged delivered flow to the next one.
+
+    The pump lag is linear with the command held over a tick, so one tick of
+    ``n`` RK4 steps of ``h`` maps Q[k] to Q[k+1] = a Q[k] + (1 - a) Qc[k] with
+    a = R(-h/tau)^n, R RK4's amplification factor; solved for Qc[k].  Replaying
+    Qc through the same integrator reproduces the logged flows exactly.
+    """
+    n, h = _substeps(period, dt)
+    z = -h / float(vehicle.pumps.time_constant)
+    a = (1.0 + z + z * z / 2.0 + z**3 / 6.0 + z**4 / 24.0) ** n
+    q = np.asarray(flows, np.float64)
+    command = (q[1:] - a * q[:-1]) / (1.0 - a)
+    return np.clip(command, 0.0, float(vehicle.pumps.max_flow))
+
+
+def apply_coefficients(vehicle: Vehicle, values) -> Vehicle:
+    """The vehicle with Table II coefficients and jet geometry from a dict (either sign, SI).
+
+    ``values`` takes what :func:`fit_coefficients` returns (or a scenario's
+    [vehicle] keys of those names); names it lacks keep the vehicle's values.
+    """
+    unknown = [k for k in values if k not in TABLE_II_NAMES and k not in GEOMETRY_KEYS]
+    if unknown:
+        raise ValueError(f"{unknown[0]}: not a Table II coefficient or jet-geometry key")
+    names = [k for k in TABLE_II_NAMES if k in values]
+    dtype = vehicle.mass.dtype
+    hydro = eqx.tree_at(lambda h: [getattr(h, k) for k in names], vehicle.hydro,
+                        [-jnp.abs(jnp.asarray(values[k], dtype)) for k in names])
+    vehicle = eqx.tree_at(lambda v: v.hydro, vehicle, hydro)
+    if any(k in values for k in GEOMETRY_KEYS):
+        current = (vehicle.jets.area[0], vehicle.jets.area[6], vehicle.jets.lever)
+        vehicle = with_geometry(vehicle, *(jnp.asarray(values[k], dtype) if k in values else c
+                                           for k, c in zip(GEOMETRY_KEYS, current)))
+    return vehicle
+
+
+#: Everything :func:`fit_coefficients` can fit, in the order of its parameter vector.
+FIT_KEYS = tuple(TABLE_II_NAMES) + GEOMETRY_KEYS
+_CHUNK = 6  # windows per compiled call (padded), so every log length shares one compile
+
+
+def _parameter_values(vehicle):
+    """(10,) magnitudes of :data:`FIT_KEYS` in the vehicle [SI]."""
+    h = vehicle.hydro
+    return jnp.stack([-getattr(h, k) for k in TABLE_II_NAMES]
+                     + [vehicle.jets.area[0], vehicle.jets.area[6], vehicle.jets.lever])
+
+
+def _with_parameters(vehicle, mags):
+    """The vehicle with the (10,) magnitudes of :data:`FIT_KEYS`."""
+    hydro = eqx.tree_at(lambda h: [getattr(h, k) for k in TABLE_II_NAMES], vehicle.hydro,
+                        [-mags[i] for i in range(len(TABLE_II_NAMES))])
+    return with_geometry(eqx.tree_at(lambda v: v.hydro, vehicle, hydro), mags[7], mags[8], mags[9])
+
+
+def _window_residual(theta, delta, vehicle, free, obs, flow0, command, scale, current, h, n):
+    """Scaled prediction error over one window, (W * 12,); the first row is the start-state offset.
+
+    ``theta`` (10,) log-magnitudes (used where ``free``, the vehicle's values
+    elsewhere), ``delta`` (12,) the start state's offset from the logged
+    sample in units of ``scale``, the per-channel noise level.
+    """
+    mags = jnp.where(free, jnp.exp(theta), _parameter_values(vehicle))
+    consts = plant_constants(_with_parameters(vehicle, mags))
+    x0 = obs[0] + scale * delta
+
+    def tick(state, flow_command):
+        inputs = PlantInput(flow_command=flow_command, current=current)
+        # plant_substeps' RK4 with its stages rolled: the same numbers, half the compile time under jacfwd
+        substep = lambda x, _: (rk4_step_rolled(lambda y: derivatives(consts, y, inputs), x, h), None)  # noqa: E731
+        state, _ = jax.lax.scan(substep, state, None, length=n)
+        return state, jnp.concatenate([state.eta, state.nu])
+
+    _, pred = jax.lax.scan(tick, PlantState(eta=x0[:6], nu=x0[6:], flows=flow0), command)
+    err = jnp.concatenate([x0[None], pred]) - obs
+    err = jnp.concatenate([err[:, :3], wrap_angle(err[:, _ANGLES]), err[:, 6:]], axis=1)
+    return (err / scale).ravel()
+
+
+@eqx.filter_jit
+def _chunk_normal_equations(theta, delta, vehicle, free, chunk, current, h, n):
+    """Residual and Gauss-Newton blocks of one chunk of windows (a fixed number, so one compile serves all).
+
+    Each window depends on theta and on its own 12 start offsets only, so its
+    Jacobian is ``jacfwd`` with 22 tangents, ``vmap``ped over the windows, and
+    J^T J has an arrow shape.  Returns the residual (w, R) and the blocks
+    J_t^T J_t (10, 10), J_t^T J_d (w, 10, 12), J_d^T J_d (w, 12, 12),
+    J_t^T r (10,), J_d^T r (w, 12).  ``weight`` is 1 for a real window, 0 for padding.
+    """
+    obs, flow0, command, scale, weight = chunk
+
+    def one(d, o, q0, c, s, wt):
+        f = lambda th, dl: wt * _window_residual(th, dl, vehicle, free, o, q0, c, s, current, h, n)  # noqa: E731
+        return f(theta, d), jax.jacfwd(f, argnums=(0, 1))(theta, d)
+
+    r, (jt, jd) = jax.vmap(one)(delta, obs, flow0, command, scale, weight)
+    jt = jt * free  # a held parameter gets a zero column
+    return (r, jnp.einsum("wri,wrj->ij", jt, jt), jnp.einsum("wri,wrj->wij", jt, jd),
+            jnp.einsum("wri,wrj->wij", jd, jd), jnp.einsum("wri,wr->i", jt, r), jnp.einsum("wri,wr->wi", jd, r))
+
+
+def _normal_equations(x, vehicle, free, data, current, h, n):
+    """``(r, blocks)`` over all windows, chunk by chunk; blocks as :func:`_chunk_normal_equations`, summed."""
+    windows = data[0].shape[0]
+    theta, delta = x[:10], np.asarray(x[10:]).reshape(windows, 12)
+    parts = [_chunk_normal_equations(theta, jnp.asarray(delta[a:a + _CHUNK]), vehicle, free,
+                                     tuple(d[a:a + _CHUNK] for d in data), current, h, n)
+             for a in range(0, windows, _CHUNK)]
+    r, att, atd, add, gt, gd = (np.concatenate([np.asarray(p[i]) for p in parts]) if i not in (1, 4)
+                                else sum(np.asarray(p[i]) for p in parts) for i in range(6))
+    return r.ravel(), (att, atd, add, gt, gd)
+
+
+def _block_step(blocks, r, lam):
+    """The damped Gauss-Newton step for [theta; delta_1..delta_w], the window offsets eliminated.
+
+    The Schur complement on theta gives exactly the dense solve with
+    Marquardt's scaling, at a cost linear in the number of windows.  A held
+    parameter's column is zero: the 1e-12 floor gives it a zero step.
+    """
+    att, atd, add, gt, gd = blocks
+    att = att + lam * np.diag(np.diag(att) + 1e-12)
+    add = add + lam * (np.diagonal(add, axis1=1, axis2=2) + 1e-12)[:, :, None] * np.eye(12)
+    inv_adt = np.linalg.solve(add, np.swapaxes(atd, 1, 2))  # (w, 12, 10)
+    inv_gd = np.linalg.solve(add, gd[..., None])[..., 0]
+    schur = att - np.einsum("wij,wjk->ik", atd, inv_adt)
+    step_t = -np.linalg.solve(schur, gt - np.einsum("wij,wj->i", atd, inv_gd))
+    step_d = -(inv_gd + np.einsum("wjk,k->wj", inv_adt, step_t))
+    return np.concatenate([step_t, step_d.ravel()])
+
+
+def _theta_information(blocks, real):
+    """Gauss-Newton information matrix of theta with the real windows' offsets marginalised (Schur complement)."""
+    att, atd, add, _, _ = blocks
+    atd, add = atd[real], add[real]
+    return att - np.einsum("wij,wjk->ik", atd, np.linalg.solve(add, np.swapaxes(atd, 1, 2)))
+
+
+def fit_coefficients(logs, vehicle: Vehicle, *, names=tuple(TABLE_II_NAMES), geometry=False,
+                     current=(0.0, 0.0, 0.0), window_s=10.0, dt=0.05, noise=None, prior_factor=10.0,
+                     iterations=30, rtol=1e-8, sources=None):
+    """Fit Table II coefficients (and, with ``geometry``, A_1, A_7, L_J) to logged trajectories.
+
+    ``logs`` are column dicts as :func:`jaxauv.io.read_trajectory_csv` returns
+    them (file units) or :class:`LogData`; ``sources`` names them in error
+    messages (the file names).  ``vehicle`` holds every parameter that is not
+    fitted and the start values of those that are (their magnitudes must be
+    > 0: the fit runs in log-magnitudes, so a sign cannot flip).  Float64: the
+    vehicle's leaves must be float64 (build it with ``jax_enable_x64`` on).
+
+    Residual (multiple shooting): each log is cut into windows of
+    ``window_s`` (a trailing part shorter than a window is not used); from each
+    window's start state the logged pump flows (delivered flows turned back
+    into the held commands by inverting the pump lag, :func:`commanded_flows`)
+    are replayed through the plant (RK4, step <= ``dt``; 0.05 s gives
+    the same fit as the simulator's 0.01 s to 1e-5, at a fifth of the cost),
+    and the predicted eta, nu at every tick are compared with
+    the log, each channel divided by its noise level (``noise``: (12,) in SI
+    units, m, rad, m/s, rad/s, in :data:`CHANNELS` order; by default estimated
+    per log by :func:`noise_levels`).
+    The start state of each window is fitted too, tied to its logged sample by
+    the same weights, so noise in the logged states does not bias the
+    coefficients (output error, not equation error).
+
+    A weak prior ties each fitted log-magnitude to its start value with a
+    standard deviation of ``log(prior_factor)`` (a factor of 10 by default):
+    negligible wherever the logs carry information (a 1 % standard error is
+    ~5e4 times more informative), it keeps a coefficient the logs do not excite
+    near its start instead of letting it wander off in an almost flat
+    direction.  Such coefficients are listed in ``info["undetermined"]``.
+
+    The water current is not identified: ``current`` (3,) [m/s], earth frame,
+    is taken as known and constant (default zero, still water).
+
+    Returns ``(values, info)``.  ``values`` is JSON-ready and keyed as a
+    scenario's [vehicle] section takes it: all seven Table II names (fitted or
+    held) with SNAME signs (<= 0, SI), plus :data:`GEOMETRY_KEYS` when
+    ``geometry``.  ``info`` holds diagnostics (start values, cost history,
+    iterations, relative standard errors and correlations from J^T J, the
+    coefficients the logs leave undetermined, the noise levels); it is not part
+    of a [vehicle] section.
+    """
+    names = tuple(names)
+    for k in names:
+        if k not in TABLE_II_NAMES:
+            raise ValueError(f"{k}: not a Table II coefficient (known: {', '.join(TABLE_II_NAMES)})")
+    keys = [k for k in FIT_KEYS if k in names or (geometry and k in GEOMETRY_KEYS)]
+    if not keys:
+        raise ValueError("nothing to fit: give Table II names or geometry=True")
+    if vehicle.mass.dtype != jnp.float64:
+        raise ValueError("fit_coefficients runs in float64: enable jax_enable_x64 before building the vehicle")
+    if not (np.isfinite(window_s) and window_s > 0) or not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"window_s and dt must be finite and > 0, got {window_s}, {dt}")
+    logs = list(logs)
+    if not logs:
+        raise ValueError("fit_coefficients needs at least one log")
+    sources = [f"log {i}" for i in range(len(logs))] if sources is None else list(sources)
+    logs = [lg if isinstance(lg, LogData) else log_data(lg, source=src) for lg, src in zip(logs, sources)]
+    start = np.asarray(_parameter_values(vehicle), np.float64)
+    free = np.array([k in keys for k in FIT_KEYS])
+    if not (np.isfinite(prior_factor) and prior_factor > 1):
+        raise ValueError(f"prior_factor must be finite and > 1, got {prior_factor}")
+    for k, v in zip(FIT_KEYS, start):
+        if k in keys and not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{k}: start value {v} must be finite and nonzero (the fit works in log-magnitude)")
+
+    data, noise_info, steps = _windows(logs, vehicle, window_s, dt, noise)
+    n, h = _substeps(logs[0].period, dt)
+    current = jnp.asarray(current, jnp.float64).reshape(3)
+    windows = int(np.sum(data[-1]))
+    theta0 = np.where(free, np.log(np.where(free, start, 1.0)), 0.0)
+    prior = free / np.log(prior_factor)  # 1 / prior standard deviation of each log-magnitude (0: held)
+    recent = []
+
+    def linearise(x):
+        r, (att, atd, add, gt, gd) = _normal_equations(x, vehicle, jnp.asarray(free), data, current, h, n)
+        r_prior = prior * (x[:10] - theta0)
+        out = (np.concatenate([r, r_prior]), (att + np.diag(prior**2), atd, add, gt + prior * r_prior, gd))
+        recent[:] = recent[-1:] + [(x, out)]
+        return out
+
+    x0 = np.concatenate([theta0, np.zeros(12 * data[0].shape[0])])
+    x, history = levenberg_marquardt(None, x0, iterations=iterations, linearise=linearise, solve=_block_step,
+                                     rtol=rtol)
+    r, blocks = next((out for xi, out in recent if xi is x), None) or linearise(x)
+    r = r[:-10]  # the data part
+    sel = np.flatnonzero(free)
+    rows = windows * steps * 12
+    scale2 = float(r @ r) / max(rows - len(sel) - 12 * windows, 1)
+    cov = np.linalg.inv(_theta_information(blocks, np.asarray(data[-1]) > 0)[np.ix_(sel, sel)]) * scale2
+    std = np.sqrt(np.diag(cov))
+    corr = cov / np.outer(std, std)
+
+    fitted = {FIT_KEYS[i]: float(np.exp(x[i])) for i in sel}
+    values = {k: (-fitted[k] if k in fitted else float(getattr(vehicle.hydro, k))) for k in TABLE_II_NAMES}
+    values.update({k: fitted[k] for k in GEOMETRY_KEYS if geometry})
+    info = {
+        "fitted": keys,
+        "start": {k: (-float(v) if k in TABLE_II_NAMES else float(v)) for k, v in zip(FIT_KEYS, start) if k in keys},
+        "relative_std_error": dict(zip(keys, (float(s) for s in std))),
+        "undetermined": [k for k, s in zip(keys, std) if s > 0.3 * np.log(prior_factor)],
+        "correlation": [[float(c) for c in row] for row in corr],
+        "cost_history": [float(c) for c in history],
+        "iterations": len(history) - 1,
+        "rms_scaled_residual": float(np.sqrt(float(r @ r) / rows)),
+        "windows": windows, "window_s": steps * logs[0].period, "samples": windows * steps,
+        "noise": [dict(zip(CHANNELS, _file_units(s))) for s in noise_info],
+        "current_mps": [float(c) for c in np.asarray(current)],
+    }
+    return values, info
+
+
+def _windows(logs, vehicle, window_s, dt, noise):
+    """Stacked window data (obs, flow0, command, scale, weight), padded to a multiple of the bucket."""
+    period = logs[0].period
+    steps = max(2, int(round(window_s / period)))
+    obs, flow0, command, scale, noise_info = [], [], [], [], []
+    for lg in logs:
+        if abs(lg.period - period) > 1e-6 * period:
+            raise ValueError(f"{lg.source}: t_s: sample period {lg.period:.6g} s differs from the first log's "
+                             f"{period:.6g} s")
+        count = lg.states.shape[0] // steps
+        if count == 0:
+            raise ValueError(f"{lg.source}: t_s: {lg.states.shape[0]} samples, shorter than one window of "
+                             f"{steps} samples ({window_s} s)")
+        s = noise_levels(lg.states) if noise is None else np.broadcast_to(np.asarray(noise, np.float64), (12,))
+        if not (np.all(np.isfinite(s)) and np.all(s > 0)):
+            raise ValueError(f"noise: expected 12 finite levels > 0, got {s}")
+        noise_info.append(s)
+        cmd = commanded_flows(lg.flows, vehicle, period, dt)
+        for j in range(count):
+            a = j * steps
+            obs.append(lg.states[a:a + steps])
+            flow0.append(lg.flows[a])
+            command.append(cmd[a:a + steps - 1])
+            scale.append(s)
+    weight = [1.0] * len(obs)
+    while len(obs) % _CHUNK:
+        obs.append(np.zeros_like(obs[0]))
+        flow0.append(np.zeros_like(flow0[0]))
+        command.append(np.zeros_like(command[0]))
+        scale.append(np.ones(12))
+        weight.append(0.0)
+    data = tuple(jnp.asarray(np.stack(a), jnp.float64) for a in (obs, flow0, command, scale, weight))
+    return data, noise_info, steps
+
+
+def _file_units(sigma):
+    s = np.asarray(sigma, np.float64).copy()
+    s[3:6], s[9:12] = np.degrees(s[3:6]), np.degrees(s[9:12])
+    return [float(x) for x in s]
+
+
+def format_report(values, info) -> str:
+    """A plain-text summary of a :func:`fit_coefficients` result (what the CLI prints)."""
+    lines = [f"{info['windows']} windows of {info['window_s']:g} s ({info['samples']} samples), "
+             f"{info['iterations']} iterations, cost {info['cost_history'][0]:.4g} -> {info['cost_history'][-1]:.4g}, "
+             f"RMS scaled residual {info['rms_scaled_residual']:.3f} (1 = at the noise level)",
+             f"{'key':8s} {'start':>12s} {'fitted':>12s} {'rel. s.e.':>9s}"]
+    for k in info["fitted"]:
+        lines.append(f"{k:8s} {info['start'][k]:12.5g} {values[k]:12.5g} {100 * info['relative_std_error'][k]:8.2f}%")
+    corr = np.asarray(info["correlation"])
+    keys = info["fitted"]
+    pairs = [(abs(corr[i, j]), keys[i], keys[j]) for i in range(len(keys)) for j in range(i)]
+    strong = [f"{a}/{b} {c:.2f}" for c, a, b in sorted(pairs, reverse=True) if c > 0.9]
+    if strong:
+        lines.append("strongly correlated (only their combination is well determined): " + ", ".join(strong[:6]))
+    if info["undetermined"]:
+        lines.append("not determined by these logs (held near the start by the prior; excite them or drop them): "
+                     + ", ".join(info["undetermined"]))
+    return "\n".join(lines)
