@@ -140,6 +140,34 @@ def cmd_jets(args):
         print(f"{row:5s} " + " ".join(f"{x:6.3f}" for x in table[i]))
 
 
+def cmd_identify(args):
+    import jax
+
+    from . import identify, io
+    from .vehicle import COEFFICIENT_SETS, paper_vehicle
+
+    if args.coefficients not in COEFFICIENT_SETS:
+        raise io.ConfigError(f"--coefficients: unknown set {args.coefficients!r} "
+                             f"(choose {', '.join(COEFFICIENT_SETS)})")
+    if not all(math.isfinite(c) for c in args.current_mps):
+        raise io.ConfigError(f"--current-mps: must be finite, got {args.current_mps}")
+    if args.window_s is not None and not (math.isfinite(args.window_s) and args.window_s > 0):
+        raise io.ConfigError(f"--window-s: must be finite and > 0, got {args.window_s}")
+    logs = [io.read_trajectory_csv(path) for path in args.log]
+    options = {} if args.window_s is None else {"window_s": args.window_s}
+    with jax.enable_x64(True):  # identification runs in float64 (DESIGN s8)
+        try:
+            values, info = identify.fit_coefficients(logs, paper_vehicle(args.coefficients), geometry=args.geometry,
+                                                     current=args.current_mps, sources=args.log, **options)
+        except ValueError as exc:  # names the log and the column
+            raise io.ConfigError(str(exc).splitlines()[0]) from None
+    if not all(math.isfinite(v) for v in values.values()):
+        raise _Fail("identification produced non-finite coefficients; nothing written", EXIT_NONFINITE)
+    io.atomic_write(args.out, json.dumps(values, indent=2, allow_nan=False) + "\n")
+    print(identify.format_report(values, info))
+    print(f"wrote {args.out} (paste its keys into a scenario's [vehicle] section)")
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="jaxauv", description="Differentiable simulator of the in-pipe AUV.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -157,6 +185,14 @@ def build_parser():
     s.add_argument("--json", action="store_true")
     s = sub.add_parser("jets", help="the switching table derived from the jet geometry (Table III)")
     s.add_argument("--json", action="store_true")
+    s = sub.add_parser("identify", help="fit Table II coefficients (and jet geometry) to logged trajectory.csv files")
+    s.add_argument("--log", action="append", required=True, help="trajectory.csv to fit (repeat for several)")
+    s.add_argument("--out", required=True, help="JSON file for the fitted [vehicle] keys")
+    s.add_argument("--coefficients", default="paper", help="Table II set to start from (default paper)")
+    s.add_argument("--geometry", action="store_true", help="also fit A_1_m2, A_7_m2, L_J_m")
+    s.add_argument("--current-mps", nargs=3, type=float, default=[0.0, 0.0, 0.0], metavar=("X", "Y", "Z"),
+                   help="known water current, earth frame (default still water)")
+    s.add_argument("--window-s", type=float, help="multiple-shooting window length (default 10 s)")
     return p
 
 
@@ -164,7 +200,8 @@ def main(argv=None):
     args = build_parser().parse_args(argv)
     from .io import ConfigError
 
-    handlers = {"simulate": cmd_simulate, "evaluate": cmd_evaluate, "openloop": cmd_openloop, "jets": cmd_jets}
+    handlers = {"simulate": cmd_simulate, "evaluate": cmd_evaluate, "openloop": cmd_openloop, "jets": cmd_jets,
+                "identify": cmd_identify}
     try:
         handlers[args.command](args)
     except _Fail as exc:

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import jaxauv
-from jaxauv import identify, io
+from jaxauv import cli, identify, io
 from jaxauv.vehicle import COEFFICIENT_SETS, TABLE_II_NAMES
 
 SCALE = dict(X_udot=1.3, Y_vdot=0.8, X_uu=1.25, Y_vv=0.75, Z_ww=1.35, M_qq=0.8, N_rr=1.2)
@@ -180,3 +180,58 @@ def test_bad_logs_name_the_column():
         identify.log_data({**cols, "Q1_lps": -np.ones(50)}, source="run.csv")
     with pytest.raises(ValueError, match="X_uv: not a Table II coefficient"):
         identify.fit_coefficients([cols], jaxauv.paper_vehicle(), names=("X_uv",))
+
+
+def test_cli_identify_writes_the_coefficients(tmp_path, logs, capsys):
+    out = tmp_path / "coefficients.json"
+    code = cli.main(["identify", "--log", logs[0], "--out", str(out), "--coefficients", "paper",
+                     "--current-mps", "0", "0", "0"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    values = json.loads(out.read_text())
+    assert set(values) == set(TABLE_II_NAMES) and all(np.isfinite(v) and v < 0 for v in values.values())
+    # one sway-and-surge log: sway and surge coefficients are found; heave and pitch are not excited,
+    # so the prior holds them near the start (Z_ww, M_qq moved by ~3 %) and the report says so
+    assert values["Y_vdot"] == pytest.approx(TRUE["Y_vdot"], rel=0.05)
+    assert values["X_uu"] == pytest.approx(TRUE["X_uu"], rel=0.05)
+    assert values["Z_ww"] == pytest.approx(-55.7, rel=0.1) and values["M_qq"] == pytest.approx(-2.426, rel=0.1)
+    assert "not determined by these logs" in captured.out and "Z_ww, M_qq" in captured.out
+    assert f"wrote {out}" in captured.out
+
+
+def _cli_error(tmp_path, capsys, argv):
+    out = tmp_path / "c.json"
+    code = cli.main(["identify", *argv, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert not out.exists() and not list(tmp_path.glob("c.json*"))  # nothing written, not even a temp file
+    return code, err
+
+
+@pytest.mark.parametrize("content,fragment", [
+    (None, "file not found"),
+    ("t_s,x_m\n0.0,abc\n", "malformed CSV"),
+    (",".join(c for c in io.CSV_COLUMNS if c != "Q7_lps") + "\n" + ",".join(["0"] * 24) + "\n",
+     "Q7_lps: missing column"),
+])
+def test_cli_identify_bad_log_exits_2(tmp_path, capsys, content, fragment):
+    path = tmp_path / "run.csv"
+    if content is not None:
+        path.write_text(content)
+    code, err = _cli_error(tmp_path, capsys, ["--log", str(path)])
+    assert code == 2 and err.startswith("jaxauv: error: ") and err.count("\n") == 1
+    assert str(path) in err and fragment in err and "Traceback" not in err
+
+
+def test_cli_identify_short_log_and_bad_options_exit_2(tmp_path, capsys, logs):
+    short = tmp_path / "short.csv"
+    short.write_text("\n".join(open(logs[0]).read().splitlines()[:31]) + "\n")  # 3 s, shorter than a window
+    code, err = _cli_error(tmp_path, capsys, ["--log", str(short)])
+    assert code == 2 and f"{short}: t_s: 30 samples, shorter than one window" in err and err.count("\n") == 1
+    code, err = _cli_error(tmp_path, capsys, ["--log", logs[0], "--coefficients", "ref99"])
+    assert code == 2 and "--coefficients: unknown set 'ref99'" in err
+
+
+def test_cli_identify_non_finite_result_exits_3(tmp_path, capsys, logs, monkeypatch):
+    monkeypatch.setattr(identify, "fit_coefficients", lambda *a, **k: ({"X_uu": float("nan")}, {}))
+    code, err = _cli_error(tmp_path, capsys, ["--log", logs[0]])
+    assert code == 3 and "non-finite" in err
