@@ -353,10 +353,13 @@ def attitude_filter_step(params: AttitudeFilter, state, inputs) -> tuple[jax.Arr
     p, q, r = rates[0], rates[1], rates[2]
     lateral = q * s_phi + r * c_phi
     c_th = jnp.where(jnp.abs(c_th) < 1e-3, jnp.where(c_th < 0, -1e-3, 1e-3), c_th)  # never at +-90 deg here
-    euler_rates = jnp.stack([p + lateral * s_th / c_th, q * c_phi - r * s_phi, lateral / c_th])
-    pred = state + params.period.astype(state.dtype) * euler_rates
-    est = pred + params.gain.astype(state.dtype) * wrap_angle(attitude - pred)
-    est = est.at[2].set(wrap_angle(est[2]))
+    ts = params.period.astype(state.dtype)
+    k = params.gain.astype(state.dtype)
+    # component by component and one stack at the end: no scatter (slow in large batches on XLA:CPU)
+    pred = (state[0] + ts * (p + lateral * s_th / c_th), state[1] + ts * (q * c_phi - r * s_phi),
+            state[2] + ts * lateral / c_th)
+    est = [x + k * wrap_angle(m - x) for x, m in zip(pred, (attitude[0], attitude[1], attitude[2]))]
+    est = jnp.stack([est[0], est[1], wrap_angle(est[2])])
     return est, est
 
 

@@ -34,7 +34,7 @@ import numpy as np
 from ._util import as_float, check_field, wrap_angle
 from .dynamics import PlantState
 from .filters import (AttitudeFilter, Hampel, HampelState, KalmanFusion, KalmanState, SlidingAverage,
-                      SlidingState, accel_to_pipe, attitude_filter_init, attitude_filter_step, attitude_gain,
+                      SlidingState, accel_to_pipe, attitude_filter_step, attitude_gain,
                       hampel_init, hampel_step, kalman_init, kalman_step, sliding_init, sliding_step)
 from .imu import IMU, IMUState, IMUTruth, imu_init, imu_step_with_noise, paper_imu
 from .sonar import Pipe, SonarArray, paper_sonars, triangulate, wall_distances
@@ -62,8 +62,8 @@ class Sensors(eqx.Module):
     hampel: Hampel
     sliding: SlidingAverage
     kalman: KalmanFusion
-    attitude_filter: AttitudeFilter
-    """Gyro-aided filter on the IMU's angles (gain 1 passes the raw angles)."""
+    attitude_filter: AttitudeFilter | None
+    """Gyro-aided filter on the IMU's angles; None passes the raw angles."""
     range_noise: jax.Array
     """White noise std on each sonar range [m]."""
     range_lsb: jax.Array
@@ -114,15 +114,16 @@ def make_sensors(*, hull_radius=0.05, period=0.1, range_noise=0.002, range_lsb=0
     true = SonarArray(angles=nominal.angles, mounts=mounts, angle_errors=errors, max_range=nominal.max_range,
                       min_range=nominal.min_range)
     imu = paper_imu(period) if imu is None else imu
-    gain = 1.0
+    att_filter = None
     if attitude_filter:
         # the filter's gain from the IMU's own noise figures (the yaw/pitch ones, the loop's angles)
         gain = attitude_gain(float(np.max(np.asarray(imu.attitude_noise))),
                              float(np.max(np.asarray(imu.rate_noise))), float(np.asarray(imu.period)))
+        att_filter = AttitudeFilter(gain=gain, period=float(np.asarray(imu.period)))
     upper = max_range * 0.999  # a reading at max_range is the "no echo / spike" value, never accepted
     return Sensors(
         sonars=true, nominal=nominal,
-        imu=imu, attitude_filter=AttitudeFilter(gain=gain, period=float(np.asarray(imu.period))),
+        imu=imu, attitude_filter=att_filter,
         hampel=Hampel(lower=float(nominal.min_range), upper=upper, floor=0.01),
         sliding=SlidingAverage(window=max(1, int(round(sliding_window_s / (period * sonar_every))))),
         kalman=KalmanFusion(accel_noise_density=kalman_accel_noise, measurement_std=max(range_noise, 1e-3),
@@ -185,7 +186,7 @@ def sensors_init(params: Sensors, plant0: PlantState, pipe: Pipe, key) -> Sensor
         sliding=sliding_init(params.sliding, 2, start, dtype),
         kalman=kalman_init(params.kalman, start, accel_to_pipe(plant0.eta[3:6], plant0.nu[:3]),
                            position_std=0.01, velocity_std=0.01),
-        attitude=attitude_filter_init(params.attitude_filter, plant0.eta[3:6]),
+        attitude=plant0.eta[3:6],
         fix=start, estimate=start, nu_prev=plant0.nu, attitude0=plant0.eta[3:6], tick=jnp.zeros((), jnp.int32),
     )
 
@@ -246,8 +247,12 @@ def sensors_step(params: Sensors, state: SensorState, inputs: tuple[PlantState, 
     imu_state, reading = imu_step_with_noise(params.imu, state.imu, truth, noise.imu)
     # the IMU reads relative to its reset; the setpoints are absolute, so add the declared start back
     attitude = reading.attitude + state.attitude0
-    attitude = attitude.at[2].set(wrap_angle(attitude[2]))
-    att_state, attitude = attitude_filter_step(params.attitude_filter, state.attitude, (attitude, reading.rates))
+    attitude = jnp.stack([attitude[0], attitude[1], wrap_angle(attitude[2])])  # a stack, not a scatter
+    if params.attitude_filter is None:
+        att_state = state.attitude
+    else:
+        att_state, attitude = attitude_filter_step(params.attitude_filter, state.attitude,
+                                                   (attitude, reading.rates))
 
     ranges, echo = _sonar_readings(params, pipe, plant.eta, noise)
     due = (state.tick % params.sonar_every) == 0
