@@ -110,7 +110,7 @@ def batch_setpoints(batch, seed=0):
     return jnp.asarray(sp, jnp.result_type(float))
 
 
-def bench_batched(vehicle, gains, scenario, batch, repeats, devices=1, sensors=False):
+def bench_batched(vehicle, gains, scenario, batch, repeats, devices=1, sensors=False, attitude_filter=True):
     """jit(vmap(rollout)); with devices > 1 the batch axis is sharded over host devices
     (one XLA CPU device per core runs its half single-threaded, instead of splitting
     every small kernel across threads)."""
@@ -124,7 +124,8 @@ def bench_batched(vehicle, gains, scenario, batch, repeats, devices=1, sensors=F
     if devices > 1:
         keys = jax.device_put(keys, NamedSharding(mesh, PartitionSpec("batch")))
     if sensors:
-        scenario = eqx.tree_at(lambda s: (s.sensors, s.pipe), scenario, (make_sensors(), make_pipe(0.8)),
+        scenario = eqx.tree_at(lambda s: (s.sensors, s.pipe), scenario,
+                               (make_sensors(attitude_filter=attitude_filter), make_pipe(0.8)),
                                is_leaf=lambda x: x is None)
 
     def one(sp, key):  # the batched plant layout, as jaxauv.simulate_batch uses it
@@ -204,6 +205,8 @@ def main(argv=None):
                     else batched)
     batched_sensors = bench_batched(vehicle, gains, scenario, args.batch, args.batch_repeats, devices=n_dev,
                                     sensors=True)
+    batched_raw_attitude = bench_batched(vehicle, gains, scenario, args.batch, args.batch_repeats, devices=n_dev,
+                                         sensors=True, attitude_filter=False)
     total_s = time.perf_counter() - t_start
     load_end = os.getloadavg()
 
@@ -221,6 +224,8 @@ def main(argv=None):
         "numpy_over_jax_batched_ratio": batched["steps_per_s"] / npy["steps_per_s"],
         "jax_batched_sensors_steps_per_s": batched_sensors["steps_per_s"],
         "sensor_chain_added_time_pct": 100.0 * (batched_sensors["median_s"] / batched["median_s"] - 1.0),
+        "sensor_chain_without_attitude_filter_added_time_pct":
+            100.0 * (batched_raw_attitude["median_s"] / batched["median_s"] - 1.0),
         "load_average_1min": [load_start[0], load_end[0]],
     }
     if args.json:
@@ -241,6 +246,7 @@ def main(argv=None):
         (f"JAX batched, vmap, 1 device, B={args.batch}", batched_vmap["steps_per_s"]),
         (f"JAX batched, vmap, {n_dev} devices", batched["steps_per_s"]),
         ("  same, sensor chain on", batched_sensors["steps_per_s"]),
+        ("  same, sensor chain without the attitude filter", batched_raw_attitude["steps_per_s"]),
     ]
     for name, sps in rows:
         print(f"{name:<34}{sps:>15.4g}{1e3 * steps60 / sps:>20.4g}{sps / npy['steps_per_s']:>10.1f}")
