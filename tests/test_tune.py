@@ -56,8 +56,8 @@ def test_loss_gradient_matches_central_differences_for_gains_and_coefficients(x6
     fd_c = np.array([central(c0, i, lambda c: f(theta, c)) for i in range(c0.size)])
     for g, fd in ((np.asarray(g_theta), fd_theta), (np.asarray(g_c), fd_c)):
         assert np.linalg.norm(g - fd) / np.linalg.norm(fd) < 1e-4, (g, fd)
-    # pitch gains matter, yaw gains do not touch a pure pitch step at first order
-    assert np.all(np.abs(fd_theta[:4]) > 1e-4) and np.all(np.abs(np.asarray(g_c)) > 1e-4)
+    # the check is not vacuous: the pitch gains and both coefficients move the loss
+    assert np.linalg.norm(fd_theta[:4]) > 1e-3 and np.all(np.abs(np.asarray(g_c)) > 1e-4)
 
 
 def test_gain_map_round_trip_and_filter_range():
@@ -226,3 +226,28 @@ def test_truncated_backpropagation_keeps_values_and_cuts_gradients():
     assert np.all(np.isfinite(np.asarray(cut[1])))
     # later windows no longer see how the gains moved the state at their start: a smaller sensitivity
     assert 0 < abs(float(cut[1][3])) < abs(float(full[1][3]))
+
+
+def test_bang_bang_time_from_the_plant_vector_field(x64):
+    from jaxauv.dynamics import PlantInput, PlantState, vector_field
+    from jaxauv.evaluate import bang_bang_time
+    from jaxauv.jets import ROWS
+
+    vehicle = jaxauv.paper_vehicle()
+    qmax = float(vehicle.pumps.max_flow)
+    table = np.asarray(vehicle.switching_table)
+
+    def accel(row, dof):
+        # the plant's own angular acceleration at rest with the row's pumps full on (no pump lag)
+        flows = jnp.asarray(qmax * table[ROWS.index(row)])
+        d = vector_field(vehicle, PlantState(eta=jnp.zeros(6), nu=jnp.zeros(6), flows=flows),
+                         PlantInput(flow_command=flows, current=jnp.zeros(3)))
+        return abs(float(d.nu[dof]))
+
+    step = math.radians(5.0)
+    for axis, letter, dof in (("pitch", "M", 4), ("yaw", "N", 5)):
+        a1, a2 = accel("+" + letter, dof), accel("-" + letter, dof)
+        expected = math.sqrt(2 * step * (1 / a1 + 1 / a2))  # accelerate at a1, brake at a2
+        assert bang_bang_time(vehicle, axis, step) == pytest.approx(expected, rel=1e-9)
+    # time grows as the square root of the step
+    assert bang_bang_time(vehicle, "sway", 0.4) == pytest.approx(2 * bang_bang_time(vehicle, "sway", 0.1), rel=1e-12)
