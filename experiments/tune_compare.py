@@ -2,8 +2,9 @@
 
     python experiments/tune_compare.py [--json] [--budget-s 300] [--check-every 5]
 
-One process, one scenario batch (experiments/scenarios/table10.toml: 5 deg
-pitch, 5 deg yaw and both, sensors on, noise seeds 0-2), one loss and one
+One process, one scenario batch (experiments/scenarios/table10.toml on the
+nominal paper vehicle: 5 deg pitch, 5 deg yaw and both, sensors on, noise
+seeds 0 and 1: 6 members), one loss and one
 hard-logic check; only the search differs.  Two problems: the 8 pitch and yaw
 gains free, then all 20 (the 12 others only act through the coupling, which
 is what makes the dimension grow without making the task easier).  Both
@@ -101,12 +102,15 @@ def run(axes, spec, hand, budget, check_every, popsize):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--budget-s", type=float, default=300.0, help="wall-time budget per method and problem")
+    ap.add_argument("--budget-s", type=float, default=240.0, help="wall-time budget per method and problem")
     ap.add_argument("--check-every", type=int, default=5, help="gradient steps between hard checks "
                     "(CMA checks every check_every/4 generations: a generation costs ~4 gradient steps)")
     ap.add_argument("--popsize", type=int, help="CMA-ES population (default 4 + 3 ln n)")
     args = ap.parse_args()
-    spec = io.load_tuning(SCENARIO)
+    # the nominal problem: the paper vehicle only (the file's robustness sets are tune_gains.py's),
+    # noise seeds 0 and 1: 3 commands x 2 seeds = 6 members
+    full = io.load_tuning(SCENARIO)
+    spec = full._replace(plants=full.plants[:1], seeds=(0, 1))
     hand = io.load_gains(HAND)
     out = [run(("pitch", "yaw"), spec, hand, args.budget_s, args.check_every, args.popsize),
            run(AXES, spec, hand, args.budget_s, args.check_every, args.popsize)]

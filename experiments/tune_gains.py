@@ -3,12 +3,14 @@
     python experiments/tune_gains.py [--json] [--tuned FILE] [--steps N] [--out FILE] [--seeds 10]
 
 Tunes the pitch and yaw gains (8 free) by gradients through the closed loop
-on ``experiments/scenarios/table10.toml`` (sensors on, three noise seeds),
+on ``experiments/scenarios/table10.toml`` (sensors on, the five Table II
+sets, the file's noise seeds),
 starting from the hand-tuned gains of the core issue, unless ``--tuned``
 gives a gains file to evaluate instead.  Every figure printed is measured on
 the hard switching logic with the quantised sensor chain, on the true state:
 seed 0 (the file's seed) in the table, and the median and worst over
-``--seeds`` seeds (0..n-1; the tuner saw only 0-2) below it.  The paper's
+``--seeds`` seeds (0..n-1; the tuner saw the file's seeds) below it, then
+the same gains on the other Table II sets against the relaxed targets.  The paper's
 REF column and refs [22], [23] are quoted from its Table X.  The bang-bang
 time is the model's own lower bound (jaxauv.evaluate.bang_bang_time).
 """
@@ -59,9 +61,10 @@ def summarise(rep, n_cases, n_seeds):
             ts = np.nan_to_num(rep.settling_time_s[idx, k], nan=np.inf)
             os_ = rep.overshoot_pct[idx, k]
             name = ("surge", "sway", "heave", "pitch", "yaw")[k]
+            fin = lambda x: float(x) if np.isfinite(x) else None  # noqa: E731 - never settled: null
             entry[name] = {"seed0": _row(rep, idx[0], k),
-                           "settling_time_s_median": float(np.median(ts)), "settling_time_s_worst": float(np.max(ts)),
-                           "overshoot_pct_median": float(np.median(os_)), "overshoot_pct_worst": float(np.max(os_))}
+                           "settling_time_s_median": fin(np.median(ts)), "settling_time_s_worst": fin(np.max(ts)),
+                           "overshoot_pct_median": fin(np.median(os_)), "overshoot_pct_worst": fin(np.max(os_))}
         entry["seeds_meeting_targets"] = int(np.sum(rep.meets[idx]))
         out[case] = entry
     return out
@@ -95,8 +98,14 @@ def main():
     batch = make_batch(spec.cases, spec.plants[:1], range(args.seeds))
     results = {name: summarise(verify(g, batch), len(spec.cases), args.seeds)
                for name, g in (("paper", paper), ("hand_tuned", hand), ("tuned", tuned))}
+    # the same tuned gains on every Table II set, against the relaxed targets (2x settle, 15 % overshoot)
+    robust = {}
+    for pname, veh in spec.plants[1:]:
+        rb = make_batch([(n, s, t.relaxed(spec.robust_settle_factor, spec.robust_overshoot_pct))
+                         for n, s, t in spec.cases], [(pname, veh)], range(args.seeds))
+        robust[pname] = summarise(verify(tuned, rb), len(spec.cases), args.seeds)
     bb = {axis: bang_bang_time(spec.vehicle, axis, math.radians(5.0)) for axis in ("pitch", "yaw")}
-    doc = {"results": results, "bang_bang_time_s": bb, "table_x": TABLE_X, "tuning": tuning,
+    doc = {"results": results, "robust_sets": robust, "bang_bang_time_s": bb, "table_x": TABLE_X, "tuning": tuning,
            "tuned_gains": tuned.to_dict(), "seeds": args.seeds}
     if args.json:
         print(json.dumps(doc, allow_nan=False))
@@ -115,16 +124,26 @@ def main():
         t = results["tuned"][single[axis]][axis]
         print(f"bang-bang minimum {bb[axis]:.2f} s; tuned settles in {t['seed0']['settling_time_s'] or float('nan'):.2f} s "
               f"= {(t['seed0']['settling_time_s'] or float('nan')) / bb[axis]:.2f}x it")
-    print(f"\nOver {args.seeds} noise seeds (median / worst; tuner saw seeds 0-2):")
+    print(f"\nOver {args.seeds} noise seeds (median / worst; the tuner saw seeds {list(spec.seeds)}):")
     for g in ("paper", "hand_tuned", "tuned"):
         for case, entry in results[g].items():
-            parts = [f"{a} Ts {e['settling_time_s_median']:.2f}/{e['settling_time_s_worst']:.2f} s "
-                     f"OS {e['overshoot_pct_median']:.1f}/{e['overshoot_pct_worst']:.1f} %"
+            f = lambda x, p: "never" if x is None else f"{x:.{p}f}"  # noqa: E731
+            parts = [f"{a} Ts {f(e['settling_time_s_median'], 2)}/{f(e['settling_time_s_worst'], 2)} s "
+                     f"OS {f(e['overshoot_pct_median'], 1)}/{f(e['overshoot_pct_worst'], 1)} %"
                      for a, e in entry.items() if a != "seeds_meeting_targets"]
             print(f"  {g:10s} {case:18s} {'; '.join(parts)}  [{entry['seeds_meeting_targets']}/{args.seeds} meet]")
+    print(f"\nTuned gains on the other Table II sets (targets {spec.robust_settle_factor:g}x settle time, "
+          f"{spec.robust_overshoot_pct:g} % overshoot; median / worst over the seeds):")
+    for pname, res in robust.items():
+        for case, entry in res.items():
+            f = lambda x, p: "never" if x is None else f"{x:.{p}f}"  # noqa: E731
+            parts = [f"{a} Ts {f(e['settling_time_s_median'], 2)}/{f(e['settling_time_s_worst'], 2)} s "
+                     f"OS {f(e['overshoot_pct_median'], 1)}/{f(e['overshoot_pct_worst'], 1)} %"
+                     for a, e in entry.items() if a != "seeds_meeting_targets"]
+            print(f"  {pname:12s} {case:18s} {'; '.join(parts)}  [{entry['seeds_meeting_targets']}/{args.seeds} meet]")
     if tuning:
         print(f"\ntuning: {tuning['steps']} steps in {tuning['wall_s']:.0f} s (incl. compile); first met all "
-              f"targets on seeds 0-2: {tuning['reached']}")
+              f"targets of its batch: {tuning['reached']}")
 
 
 if __name__ == "__main__":
