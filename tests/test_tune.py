@@ -165,7 +165,11 @@ def test_cli_tune_writes_gains_figures_and_report(tmp_path, capsys):
     path = tmp_path / "t.toml"
     path.write_text(TUNE_TOML)
     out, plots = tmp_path / "gains.json", tmp_path / "plots"
+    from jaxauv.tune import loss_trace_count
+
+    traces = loss_trace_count()
     assert main(["tune", "--scenario", str(path), "--out", str(out), "--plots", str(plots)]) == 0
+    assert loss_trace_count() - traces <= 1  # the loss is traced once, not once per optimiser step
     tuned = io.load_gains(str(out))
     base = io.recommended_gains()
     np.testing.assert_array_equal(np.asarray(tuned.P)[:3], np.asarray(base.P)[:3])  # only pitch was free
