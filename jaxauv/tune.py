@@ -101,6 +101,10 @@ class LossConfig:
     """Weight of the mean |error| / HOLD_SCALE of the axes a case does not step (they must stay put) [-]."""
     aggregate: str = "mean"
     """How batch members combine: mean | cvar | max."""
+    vectorised: bool = False
+    """Plant layout of the rollouts (:func:`jaxauv.simulate.rollout`).  The batched layout pays
+    at thousands of members; for tuning batches of 6-90 the per-vehicle one is faster: a gradient
+    of 30 members 0.40 s against 0.77 s, a forward population of 60 0.14 s against 0.33 s."""
     cvar_alpha: float = 0.2
     """Fraction of worst members CVaR averages [-]."""
 
@@ -271,7 +275,7 @@ def for_gradients(scenario: Scenario, *, horizon_ticks: int | None = None) -> Sc
 def batch_losses(gains: Gains, batch: Batch, cfg: LossConfig, gradient_window=None):
     """(B,) member losses and their soft metrics for one gain set (un-jitted)."""
     def one(v, s, k, t):
-        traj = rollout(v, gains, s, key=k, vectorised=True, gradient_window=gradient_window)
+        traj = rollout(v, gains, s, key=k, vectorised=cfg.vectorised, gradient_window=gradient_window)
         return case_loss(traj, t, cfg)
     key_axis = None if batch.keys is None else 0
     return jax.vmap(one, in_axes=(0, 0, key_axis, 0))(batch.vehicles, batch.scenarios, batch.keys,
@@ -326,9 +330,9 @@ class HardReport(typing.NamedTuple):
 
 
 @eqx.filter_jit
-def _hard_batch(gains, vehicles, scenarios, keys):
+def _hard_batch(gains, vehicles, scenarios, keys, vectorised=False):
     def one(v, s, k):
-        traj = rollout(v, gains, s, key=k, vectorised=True)
+        traj = rollout(v, gains, s, key=k, vectorised=vectorised)
         y = axis_signals(traj)
         y0, yf = y[0], traj.setpoint[-1]
         info = jax.vmap(lambda yk, a, b: step_info(traj.t, yk, a, b), in_axes=(1, 0, 0))(y, y0, yf)
@@ -339,10 +343,14 @@ def _hard_batch(gains, vehicles, scenarios, keys):
     return jax.vmap(one, in_axes=(0, 0, key_axis))(vehicles, scenarios, keys)
 
 
-def verify(gains: Gains, batch: Batch) -> HardReport:
-    """Run the batch on its own (hard, quantised) scenarios and check every target with step_info."""
+def verify(gains: Gains, batch: Batch, *, vectorised: bool | None = None) -> HardReport:
+    """Run the batch on its own (hard, quantised) scenarios and check every target with step_info.
+
+    ``vectorised`` picks the plant layout (default: the batched one from 512 members up).
+    """
+    vec = batch.size >= 512 if vectorised is None else vectorised
     info, stepped, clearance, finite = jax.device_get(_hard_batch(gains, batch.vehicles, batch.scenarios,
-                                                                  batch.keys))
+                                                                  batch.keys, vec))
     t = jax.device_get(batch.targets)
     stepped = np.asarray(stepped)
     nan = np.nan
