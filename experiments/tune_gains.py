@@ -2,7 +2,9 @@
 
     python experiments/tune_gains.py [--json] [--tuned FILE] [--steps N] [--out FILE] [--seeds 10]
 
-Tunes the pitch and yaw gains (8 free) by gradients through the closed loop
+Tunes the pitch and yaw gains (8 free) by gradients through the closed loop, in
+the two stages the shipped gains came from (the paper vehicle with seeds 0-2 and
+no hold term, then the whole batch of the file),
 on ``experiments/scenarios/table10.toml`` (sensors on, the five Table II
 sets, the file's noise seeds),
 starting from the hand-tuned gains of the core issue, unless ``--tuned``
@@ -16,6 +18,7 @@ time is the model's own lower bound (jaxauv.evaluate.bang_bang_time).
 """
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -74,7 +77,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--tuned", help="evaluate this gains file instead of tuning")
-    ap.add_argument("--steps", type=int, help="optimiser steps (default: the file's)")
+    ap.add_argument("--steps", type=int, help="optimiser steps of stage 1 (default: the file's)")
+    ap.add_argument("--steps2", type=int, default=120, help="optimiser steps of stage 2 (all Table II sets)")
     ap.add_argument("--out", help="write the tuned gains here")
     ap.add_argument("--seeds", type=int, default=10, help="evaluation seeds 0..n-1")
     args = ap.parse_args()
@@ -85,13 +89,21 @@ def main():
     if args.tuned:
         tuned = io.load_gains(args.tuned)
     else:
-        gmap, train, verify_batch = problem_from_spec(spec, hand)
+        # the two stages the shipped gains came from (docs/model.md section 13): the paper vehicle
+        # with seeds 0-2 and no hold term, then the file's whole batch (all Table II sets)
         t0 = time.perf_counter()
-        res = tune(gmap, train, spec.loss, steps=args.steps or spec.steps, learning_rate=spec.learning_rate,
+        stage1 = spec._replace(plants=spec.plants[:1], seeds=(0, 1, 2),
+                               loss=dataclasses.replace(spec.loss, hold_weight=0.0))
+        gmap, train, verify_batch = problem_from_spec(stage1, hand)
+        res1 = tune(gmap, train, stage1.loss, steps=args.steps or spec.steps, learning_rate=spec.learning_rate,
+                    verify_batch=verify_batch, check_every=spec.check_every)
+        gmap, train, verify_batch = problem_from_spec(spec, res1.gains)
+        res = tune(gmap, train, spec.loss, steps=args.steps2, learning_rate=spec.learning_rate,
                    verify_batch=verify_batch, check_every=spec.check_every)
         tuned = res.gains
-        tuning = {"wall_s": time.perf_counter() - t0, "steps": len(res.history),
-                  "reached": None if res.reached is None else {k: v for k, v in res.reached.items() if k != "theta"}}
+        tuning = {"wall_s": time.perf_counter() - t0, "steps": [len(res1.history), len(res.history)],
+                  "reached": None if res.reached is None else {k: v for k, v in res.reached.items() if k != "theta"},
+                  "stage2_members_meeting": int(np.sum(res.report.meets)), "stage2_members": len(res.report.meets)}
         if args.out:
             io.save_gains(tuned, args.out)
 
@@ -142,8 +154,8 @@ def main():
                      for a, e in entry.items() if a != "seeds_meeting_targets"]
             print(f"  {pname:12s} {case:18s} {'; '.join(parts)}  [{entry['seeds_meeting_targets']}/{args.seeds} meet]")
     if tuning:
-        print(f"\ntuning: {tuning['steps']} steps in {tuning['wall_s']:.0f} s (incl. compile); first met all "
-              f"targets of its batch: {tuning['reached']}")
+        print(f"\ntuning: {tuning['steps']} steps (two stages) in {tuning['wall_s']:.0f} s incl. compile; stage 2 "
+              f"met {tuning['stage2_members_meeting']}/{tuning['stage2_members']} members of its batch")
 
 
 if __name__ == "__main__":
