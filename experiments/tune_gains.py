@@ -96,10 +96,10 @@ def main():
                                loss=dataclasses.replace(spec.loss, hold_weight=0.0))
         gmap, train, verify_batch = problem_from_spec(stage1, hand)
         res1 = tune(gmap, train, stage1.loss, steps=args.steps or spec.steps, learning_rate=spec.learning_rate,
-                    verify_batch=verify_batch, check_every=spec.check_every)
+                    clip_norm=spec.clip_norm, verify_batch=verify_batch, check_every=spec.check_every)
         gmap, train, verify_batch = problem_from_spec(spec, res1.gains)
         res = tune(gmap, train, spec.loss, steps=args.steps2, learning_rate=spec.learning_rate,
-                   verify_batch=verify_batch, check_every=spec.check_every)
+                   clip_norm=spec.clip_norm, verify_batch=verify_batch, check_every=spec.check_every)
         tuned = res.gains
         tuning = {"wall_s": time.perf_counter() - t0, "steps": [len(res1.history), len(res.history)],
                   "reached": None if res.reached is None else {k: v for k, v in res.reached.items() if k != "theta"},

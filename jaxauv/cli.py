@@ -37,18 +37,7 @@ def _load(args):
 
     path = args.scenario or _builtin_scenario_path()
     vehicle, scenario, seed = io.load_scenario_with_seed(path)
-    if args.gains in (None, "recommended"):
-        gains, gains_name = io.recommended_gains(), "recommended"
-    elif args.gains == "paper":
-        gains, gains_name = io.paper_gains(), "paper"
-    else:
-        gains, gains_name = io.load_gains(args.gains), args.gains
-    from .pid import check_filter
-
-    try:
-        check_filter(gains, float(np.asarray(scenario.control_period)))
-    except ValueError as exc:
-        raise io.ConfigError(f"{gains_name}: N: {exc}") from None
+    gains = _gains(args.gains, float(np.asarray(scenario.control_period)))
     args.seed_value = seed
     return vehicle, scenario, gains, str(path)
 
@@ -110,14 +99,22 @@ def cmd_evaluate(args):
           f"{metrics['controller_faults']}")
 
 
-def _start_gains(name):
+def _gains(name, period):
+    """Gains named on the command line (a JSON file, 'paper' or 'recommended'), checked for N Ts."""
     from . import io
+    from .pid import check_filter
 
     if name in (None, "recommended"):
-        return io.recommended_gains()
-    if name == "paper":
-        return io.paper_gains()
-    return io.load_gains(name)
+        gains, name = io.recommended_gains(), "recommended"
+    elif name == "paper":
+        gains = io.paper_gains()
+    else:
+        gains = io.load_gains(name)
+    try:
+        check_filter(gains, period)
+    except ValueError as exc:
+        raise io.ConfigError(f"{name}: N: {exc}") from None
+    return gains
 
 
 class _Progress:
@@ -171,25 +168,21 @@ def cmd_tune(args):
     import jax
 
     from . import io, plotting
+    from .pid import check_filter
     from .simulate import simulate
     from .tune import problem_from_spec, tune, verify
 
     spec = io.load_tuning(args.scenario)
-    gains0 = _start_gains(args.gains)
-    from .pid import check_filter
-
     period = float(np.asarray(spec.scenario.control_period))
-    try:
-        check_filter(gains0, period)
-    except ValueError as exc:
-        raise io.ConfigError(f"{args.gains}: N: {exc}") from None
+    gains0 = _gains(args.gains, period)
     steps = spec.steps if args.steps is None else args.steps
     gmap, train, verify_batch = problem_from_spec(spec, gains0)
     print(f"tuning {gmap.size} gains ({', '.join(spec.axes)}) over {train.size} rollouts per step, "
           f"{steps} steps", file=sys.stderr)
     before = verify(gains0, verify_batch)
     result = tune(gmap, train, spec.loss, steps=steps, learning_rate=spec.learning_rate,
-                  verify_batch=verify_batch, check_every=spec.check_every, stop_at_target=spec.stop_at_target,
+                  clip_norm=spec.clip_norm, verify_batch=verify_batch, check_every=spec.check_every,
+                  stop_at_target=spec.stop_at_target,
                   gradient_window=spec.gradient_window_ticks, checkpoint=args.checkpoint, resume=args.resume,
                   progress=_Progress(steps))
     gains = result.gains
