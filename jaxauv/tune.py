@@ -282,13 +282,6 @@ def batch_losses(gains: Gains, batch: Batch, cfg: LossConfig, gradient_window=No
                                                       batch.targets)
 
 
-def make_loss(gmap: GainMap, batch: Batch, cfg: LossConfig, gradient_window=None):
-    """``loss(theta) -> (scalar, (member losses, SoftMetrics))``, pure, ready for grad/jit/vmap."""
-    def loss(theta):
-        return batch_loss(theta, gmap, batch, cfg, gradient_window)
-    return loss
-
-
 _TRACES = {"loss": 0}
 
 
@@ -433,7 +426,7 @@ def optimise(value_and_grad, theta0, *, steps: int, learning_rate: float = 0.05,
                                                          and time.perf_counter() - t0 > max_seconds):
             break
         # what a checkpoint taken after an accepted step holds: the state before it (resuming redoes it)
-        resume_point = (theta, state, list(history), reached)
+        resume_point = (theta, state, reached)
         (loss, aux), grad = value_and_grad(theta)
         rollouts += rollouts_per_step
         accepted = _finite(loss) and _finite(grad)
@@ -464,8 +457,8 @@ def optimise(value_and_grad, theta0, *, steps: int, learning_rate: float = 0.05,
             # only parameters whose loss was seen finite are written: after an accepted step, the
             # start of this step (resuming redoes it); after a rejected one, the restored state
             if accepted:
-                th, st, hist, rch = resume_point
-                save_checkpoint(checkpoint, th, st, step, hist, rch, time.perf_counter() - t0)
+                th, st, rch = resume_point
+                save_checkpoint(checkpoint, th, st, step, history[:-1], rch, time.perf_counter() - t0)
             else:
                 save_checkpoint(checkpoint, theta, state, step + 1, history, reached, time.perf_counter() - t0)
     final = np.asarray(reached["theta"]) if reached is not None else best[1]
@@ -498,9 +491,13 @@ def tune(gmap: GainMap, train: Batch, cfg: LossConfig, *, steps: int, learning_r
         check_every=check_every, stop_at_target=stop_at_target, rollouts_per_step=train.size,
         rollouts_per_check=0 if verify_batch is None else verify_batch.size, checkpoint=checkpoint,
         checkpoint_every=checkpoint_every, resume=resume, progress=progress, max_seconds=max_seconds)
-    gains = gmap.gains(jnp.asarray(final, dtype))
+    return _result(gmap, final, history, reached, verify_batch)
+
+
+def _result(gmap: GainMap, theta, history, reached, verify_batch) -> TuneResult:
+    gains = gmap.gains(jnp.asarray(theta, gmap.base.P.dtype))
     report = None if verify_batch is None else verify(gains, verify_batch)
-    return TuneResult(theta=final, gains=gains, history=history, report=report, reached=reached)
+    return TuneResult(theta=theta, gains=gains, history=history, report=report, reached=reached)
 
 
 # ---------------------------------------------------------------- checkpoints
@@ -591,9 +588,7 @@ def cma_tune(gmap: GainMap, train: Batch, cfg: LossConfig, *, max_evaluations: i
         if reached is not None and stop_at_target:
             break
     final = np.asarray(reached["theta"]) if reached is not None else best[1]
-    gains = gmap.gains(jnp.asarray(final, dtype))
-    report = None if verify_batch is None else verify(gains, verify_batch)
-    return TuneResult(theta=final, gains=gains, history=history, report=report, reached=reached)
+    return _result(gmap, final, history, reached, verify_batch)
 
 
 def problem_from_spec(spec, gains: Gains):
