@@ -341,7 +341,7 @@ def attitude_gain(angle_noise, rate_noise, period):
     return max(p / (p + r), 1e-3)
 
 
-def attitude_filter_init(params: AttitudeFilter, attitude) -> jax.Array:
+def attitude_filter_init(params: AttitudeFilter | None, attitude) -> jax.Array:
     """State: the (3,) attitude estimate, starting at the first reading [rad]."""
     return jnp.asarray(attitude)
 

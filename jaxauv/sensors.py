@@ -34,7 +34,7 @@ import numpy as np
 from ._util import as_float, check_field, wrap_angle
 from .dynamics import PlantState
 from .filters import (AttitudeFilter, Hampel, HampelState, KalmanFusion, KalmanState, SlidingAverage,
-                      SlidingState, accel_to_pipe, attitude_filter_step, attitude_gain,
+                      SlidingState, accel_to_pipe, attitude_filter_init, attitude_filter_step, attitude_gain,
                       hampel_init, hampel_step, kalman_init, kalman_step, sliding_init, sliding_step)
 from .imu import IMU, IMUState, IMUTruth, imu_init, imu_step_with_noise, paper_imu
 from .sonar import Pipe, SonarArray, paper_sonars, triangulate, wall_distances
@@ -186,7 +186,7 @@ def sensors_init(params: Sensors, plant0: PlantState, pipe: Pipe, key) -> Sensor
         sliding=sliding_init(params.sliding, 2, start, dtype),
         kalman=kalman_init(params.kalman, start, accel_to_pipe(plant0.eta[3:6], plant0.nu[:3]),
                            position_std=0.01, velocity_std=0.01),
-        attitude=plant0.eta[3:6],
+        attitude=attitude_filter_init(params.attitude_filter, plant0.eta[3:6]),
         fix=start, estimate=start, nu_prev=plant0.nu, attitude0=plant0.eta[3:6], tick=jnp.zeros((), jnp.int32),
     )
 
