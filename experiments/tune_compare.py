@@ -31,7 +31,7 @@ import numpy as np
 
 from jaxauv import io
 from jaxauv.jets import AXES
-from jaxauv.tune import (GainMap, _loss_and_grad, _population_loss, cma_tune, problem_from_spec, tune, verify)
+from jaxauv.tune import (_loss_and_grad, _population_loss, cma_tune, problem_from_spec, tune, verify)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCENARIO = os.path.join(HERE, "scenarios", "table10.toml")
@@ -58,8 +58,7 @@ def final_metrics(report):
 
 
 def run(axes, spec, hand, budget, check_every, popsize):
-    gmap, train, verify_batch = problem_from_spec(spec, hand)
-    gmap = GainMap.for_axes(hand, axes, float(np.asarray(spec.scenario.control_period)))
+    gmap, train, verify_batch = problem_from_spec(spec._replace(axes=tuple(axes)), hand)
     theta0 = gmap.theta0()
     cfg = spec.loss
 
