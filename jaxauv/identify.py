@@ -230,9 +230,7 @@ def _parameter_values(vehicle):
 
 def _with_parameters(vehicle, mags):
     """The vehicle with the (10,) magnitudes of :data:`FIT_KEYS`."""
-    hydro = eqx.tree_at(lambda h: [getattr(h, k) for k in TABLE_II_NAMES], vehicle.hydro,
-                        [-mags[i] for i in range(len(TABLE_II_NAMES))])
-    return with_geometry(eqx.tree_at(lambda v: v.hydro, vehicle, hydro), mags[7], mags[8], mags[9])
+    return apply_coefficients(vehicle, {k: mags[i] for i, k in enumerate(FIT_KEYS)})
 
 
 def _window_residual(theta, delta, vehicle, free, obs, flow0, command, scale, current, h, n):
