@@ -166,9 +166,7 @@ def sensors_from_table(path, t: dict, period: float, pipe_diameter: float, hull_
     from .sensors import ESTIMATORS, make_sensors
 
     enabled = _bool(path, "[sensors] enabled", t["enabled"])
-    seed = t["seed"]
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigError(f"{path}: [sensors] seed: expected a non-negative integer, got {seed!r}")
+    seed = _count(path, "[sensors] seed", t["seed"], minimum=0)
     if not enabled:
         return None, seed
     if t["estimator"] not in ESTIMATORS:
@@ -522,9 +520,9 @@ def load_tuning(path) -> TuningSpec:
     for name in sets:
         plants.append((name, vehicle_from_table(path, {**vdoc, "coefficients": name})))
     seeds = t["seeds"]
-    if not isinstance(seeds, list) or not seeds or any(isinstance(x, bool) or not isinstance(x, int) or x < 0
-                                                       for x in seeds):
+    if not isinstance(seeds, list) or not seeds:
         raise ConfigError(f"{path}: [tuning] seeds: expected a list of non-negative integers, got {seeds!r}")
+    seeds = [_count(path, f"[tuning] seeds[{i}]", x, minimum=0) for i, x in enumerate(seeds)]
     period = float(np.asarray(scenario.control_period))
     horizon = scenario.duration if t["horizon_s"] is None else _number(path, "[tuning] horizon_s", t["horizon_s"],
                                                                         positive=True)
