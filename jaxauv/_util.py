@@ -82,15 +82,38 @@ def max_smooth(x, eps, axis=-1):
     return eps * jax.nn.logsumexp(x / eps, axis=axis)
 
 
-def wrap_angle(a):
-    """Angle wrapped to (-pi, pi]; atan2 of sin/cos is cheap on a microcontroller too."""
-    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
-
-
 # pi/2 split in two parts (Cody-Waite) so that x - k*pi/2 stays exact for the
 # angles a vehicle meets (|x| up to ~1e5 rad in float64, ~1e3 in float32)
 _PIO2_HI = 1.5707963267341256      # 33 significant bits of pi/2
 _PIO2_LO = 6.077100506506192e-11   # pi/2 - _PIO2_HI
+# the float32 three-part split of pi/2: the first parts have few enough bits that k * part is exact
+_PIO2_F32 = (1.5703125, 4.8375129699707031e-4, 7.5497899548918821e-8)
+
+
+def _reduce(x, k, scale=1.0):
+    """x - k * scale * pi/2 with the Cody-Waite split (scale a power of two, so still exact)."""
+    if x.dtype == jnp.float32:
+        hi, mid, lo = (scale * p for p in _PIO2_F32)
+        return ((x - k * hi) - k * mid) - k * lo
+    return (x - k * (scale * _PIO2_HI)) - k * (scale * _PIO2_LO)
+
+
+def wrap_angle(a):
+    """Angle wrapped to [-pi, pi]: a - 2 pi round(a / 2 pi), gradient 1.
+
+    One rounding and three multiply-adds: it vectorises on XLA:CPU, where
+    ``atan2(sin a, cos a)`` is three scalar library calls per element (it was
+    a tenth of the sensor chain's time), and a microcontroller has
+    ``roundf`` too.  It agrees with the atan2 form to rounding, except that
+    an angle at -pi may stay there instead of becoming +pi.
+    """
+    a = jnp.asarray(a)
+    if not jnp.issubdtype(a.dtype, jnp.floating):
+        a = a.astype(jnp.result_type(float))
+    r = _reduce(a, jnp.round(a * (0.5 / jnp.pi)), 4.0)
+    pi = jnp.asarray(jnp.pi, a.dtype)
+    # a / 2 pi may round onto the .5 boundary: one correction keeps the result inside [-pi, pi]
+    return jnp.where(r > pi, r - 2 * pi, jnp.where(r < -pi, r + 2 * pi, r))
 _SIN_C = [(-1.0) ** n / __import__("math").factorial(2 * n + 1) for n in range(8)]  # up to r^15
 _COS_C = [(-1.0) ** n / __import__("math").factorial(2 * n) for n in range(9)]      # up to r^16
 
@@ -113,11 +136,7 @@ def sincos(x):
     gradients are those of the true functions to the same order.
     """
     k = jnp.round(x * (2.0 / jnp.pi))
-    if x.dtype == jnp.float32:
-        # three-part split whose first parts have few enough bits that k * part is exact in float32
-        r = ((x - k * 1.5703125) - k * 4.8375129699707031e-4) - k * 7.5497899548918821e-8
-    else:
-        r = (x - k * _PIO2_HI) - k * _PIO2_LO
+    r = _reduce(x, k)
     r2 = r * r
     s = r * _horner(_SIN_C, r2)
     c = _horner(_COS_C, r2)
