@@ -136,8 +136,8 @@ class Hampel(eqx.Module):
 class HampelState(eqx.Module):
     values: jax.Array
     """(window, n) ring buffer of in-range samples [signal units]."""
-    valid: jax.Array
-    """(window, n) which buffer entries are filled."""
+    valid: jax.Array | None
+    """(window, n) which buffer entries are filled; None for a window filled at start (always full)."""
     index: jax.Array
     """(n,) slot each channel's next in-range sample goes to."""
     last: jax.Array
@@ -146,10 +146,23 @@ class HampelState(eqx.Module):
     """(n,) whether the latest sample was accepted."""
 
 
-def hampel_init(params: Hampel, n_channels: int, initial=0.0, dtype=None) -> HampelState:
-    """Empty window; ``initial`` is held until the first accepted sample."""
+def hampel_init(params: Hampel, n_channels: int, initial=0.0, dtype=None, *, prefill: bool = False
+                ) -> HampelState:
+    """Empty window; ``initial`` is held until the first accepted sample.
+
+    ``prefill=True`` starts with the window full of ``initial`` (a history of
+    readings at rest before the run, as the sensor chain has): the window is
+    then always full, the state carries no mask (``valid=None``) and each step
+    is a plain median of ``window`` values, about half the work of the masked
+    one.  From the first ``window`` accepted samples on the two agree.
+    """
     dtype = _signal(initial).dtype if dtype is None else dtype
     shape = (params.window, n_channels)
+    if prefill:
+        full = jnp.broadcast_to(jnp.asarray(initial, dtype), (n_channels,))
+        return HampelState(values=jnp.broadcast_to(full, shape), valid=None,
+                           index=jnp.zeros((n_channels,), jnp.int32), last=full,
+                           accepted=jnp.zeros((n_channels,), bool))
     return HampelState(values=jnp.zeros(shape, dtype), valid=jnp.zeros(shape, bool),
                        index=jnp.zeros((n_channels,), jnp.int32),
                        last=jnp.broadcast_to(jnp.asarray(initial, dtype), (n_channels,)),
@@ -172,6 +185,40 @@ def _sorted_rows(v):
     return rows
 
 
+def _merge_network(n):
+    """Comparator pairs (i < j) of Batcher's odd-even merge sort for n inputs.
+
+    Built for the next power of two and cut to n: padding entries would be
+    +inf, which no comparator moves below index n, so the dropped comparators
+    are no-ops.  16 comparators for n = 7 against 21 for the bubble network.
+    """
+    size = 1 << max(n - 1, 0).bit_length()
+    pairs = []
+    p = 1
+    while p < size:
+        k = p
+        while k >= 1:
+            for j in range(k % p, size - k, 2 * k):
+                for i in range(min(k, size - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    return [(a, b) for a, b in pairs if b < n]
+
+
+def _median_rows(v):
+    """Median along axis 0 of a small (n, ch) array, by a sorting network (elementwise min/max).
+
+    XLA removes the comparators the middle row(s) do not depend on.
+    """
+    rows = [v[i] for i in range(v.shape[0])]
+    for a, b in _merge_network(len(rows)):
+        rows[a], rows[b] = jnp.minimum(rows[a], rows[b]), jnp.maximum(rows[a], rows[b])
+    n = len(rows)
+    return rows[n // 2] if n % 2 else 0.5 * (rows[n // 2 - 1] + rows[n // 2])
+
+
 def _masked_median(v, mask):
     """Median along axis 0 of the entries where ``mask``; inf where none."""
     count = jnp.sum(mask, axis=0)
@@ -192,8 +239,16 @@ def hampel_step(params: Hampel, state: HampelState, x, valid=None) -> tuple[Hamp
     # The window is a shift register (newest last), not an indexed ring: under vmap a per-sample
     # index becomes a scatter, which cost as much as the whole rest of the sensor chain.
     shifted = jnp.concatenate([state.values[1:], x[None]], axis=0)
-    shifted_mask = jnp.concatenate([state.valid[1:], jnp.ones_like(ok)[None]], axis=0)
     values = jnp.where(ok[None], shifted, state.values)
+    index = jnp.where(ok, (state.index + 1) % params.window, state.index).astype(jnp.int32)
+    if state.valid is None:  # prefilled: the window is always full (static), a plain median
+        med = _median_rows(values)
+        mad = _median_rows(jnp.abs(values - med))
+        threshold = jnp.maximum(params.n_sigma * MAD_TO_SIGMA * mad, params.floor)
+        accept = ok & (jnp.abs(x - med) <= threshold)
+        y = jnp.where(accept, x, state.last)
+        return HampelState(values=values, valid=None, index=index, last=y, accepted=accept), y
+    shifted_mask = jnp.concatenate([state.valid[1:], jnp.ones_like(ok)[None]], axis=0)
     mask = jnp.where(ok[None], shifted_mask, state.valid)
     med, count = _masked_median(values, mask)
     some = count > 0
@@ -203,7 +258,6 @@ def hampel_step(params: Hampel, state: HampelState, x, valid=None) -> tuple[Hamp
     threshold = jnp.maximum(params.n_sigma * MAD_TO_SIGMA * jnp.where(some, mad, 0.0), params.floor)
     accept = ok & (jnp.abs(x - med) <= threshold)
     y = jnp.where(accept, x, state.last)
-    index = jnp.where(ok, (state.index + 1) % params.window, state.index).astype(jnp.int32)
     return HampelState(values=values, valid=mask, index=index, last=y, accepted=accept), y
 
 

@@ -5,8 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxauv.filters import (FusionEstimate, Hampel, KalmanFusion, SlidingAverage, accel_to_pipe, filter_delay,
-                            hampel_init, hampel_step, kalman_init, kalman_step, sliding_init, sliding_step)
+import itertools
+
+from jaxauv.filters import (FusionEstimate, Hampel, KalmanFusion, SlidingAverage, _median_rows, _merge_network,
+                            accel_to_pipe, filter_delay, hampel_init, hampel_step, kalman_init, kalman_step,
+                            sliding_init, sliding_step)
 
 DT = 0.1
 N = 150  # the paper's 15 s at 0.1 s
@@ -34,12 +37,16 @@ def _run_hampel(params, x, valid=None):
 
 
 @jax.jit
-def _hampel_jit(params, x, valid):
+def _hampel_jit(params, x, valid, prefill=None):
     def body(s, xv):
         s, y = hampel_step(params, s, xv[0], xv[1])
         return s, (y, s.accepted)
 
-    _, (y, acc) = jax.lax.scan(body, hampel_init(params, x.shape[1], dtype=x.dtype), (x, valid))
+    if prefill is None:
+        init = hampel_init(params, x.shape[1], dtype=x.dtype)
+    else:
+        init = hampel_init(params, x.shape[1], prefill, dtype=x.dtype, prefill=True)
+    _, (y, acc) = jax.lax.scan(body, init, (x, valid))
     return y, acc
 
 
@@ -173,6 +180,41 @@ def test_hampel_floor_keeps_quantised_noise():
     _, acc_nofloor = _run_hampel(Hampel(window=7), x)
     _, acc = _run_hampel(Hampel(window=7, floor=0.02), x)
     assert not acc_nofloor.all() and acc.all()
+
+
+def test_sorting_network_sorts_and_gives_the_median():
+    for n in range(1, 10):
+        net = _merge_network(n)
+        assert all(0 <= a < b < n for a, b in net)
+        for bits in itertools.product([0, 1], repeat=n):  # zero-one principle: sorts every input
+            r = list(bits)
+            for a, b in net:
+                r[a], r[b] = min(r[a], r[b]), max(r[a], r[b])
+            assert r == sorted(bits)
+        v = np.random.default_rng(n).normal(size=(n, 4))
+        np.testing.assert_allclose(np.asarray(_median_rows(jnp.asarray(v))), np.median(v, axis=0), rtol=1e-6)
+    assert len(_merge_network(7)) == 16  # Batcher's count, against 21 for the bubble network
+
+
+def test_hampel_prefilled_window_matches_the_masked_one(x64):
+    # once the window holds `window` in-range samples the two starts filter identically
+    rng = np.random.default_rng(3)
+    x = 0.2 + 0.002 * rng.normal(size=(300, 3))
+    x[rng.integers(0, 300, 30), rng.integers(0, 3, 30)] = 2.0  # out-of-range spikes
+    x[rng.integers(0, 300, 20), rng.integers(0, 3, 20)] += 0.05  # in-range outliers
+    valid = rng.random((300, 3)) > 0.02
+    params = Hampel(window=7, lower=0.01, upper=1.9, floor=0.005)
+    y, acc = _hampel_jit(params, jnp.asarray(x), jnp.asarray(valid))
+    yp, accp = _hampel_jit(params, jnp.asarray(x), jnp.asarray(valid), jnp.full(3, 0.2))
+    ok = valid & (x >= 0.01) & (x <= 1.9)
+    for ch in range(3):
+        filled = np.flatnonzero(np.cumsum(ok[:, ch]) >= 7)[0]
+        np.testing.assert_array_equal(np.asarray(accp)[filled:, ch], np.asarray(acc)[filled:, ch])
+        first_accept = filled + np.flatnonzero(np.asarray(acc)[filled:, ch])[0]
+        np.testing.assert_array_equal(np.asarray(yp)[first_accept:, ch], np.asarray(y)[first_accept:, ch])
+    # and the prefilled one rejects the spikes from the very first sample (the masked one cannot)
+    assert not np.asarray(accp)[~ok].any()
+    assert np.max(np.abs(np.asarray(yp) - 0.2)) < 0.06
 
 
 def test_hampel_validation():
