@@ -163,7 +163,9 @@ def _cross2(u, v):
 def _triangle_quality(p):
     """4 sqrt(3) area / (sum of squared sides) of (..., 3, 2) triangles: 1 equilateral, 0 collinear."""
     b, c = p[..., 1, :] - p[..., 0, :], p[..., 2, :] - p[..., 0, :]
-    sides2 = jnp.sum(b * b, -1) + jnp.sum(c * c, -1) + jnp.sum((c - b) ** 2, -1)
+    d = c - b
+    # sums of two written out: a reduction over a size-2 axis is a loop of its own on XLA:CPU
+    sides2 = (b[..., 0] ** 2 + b[..., 1] ** 2) + (c[..., 0] ** 2 + c[..., 1] ** 2) + (d[..., 0] ** 2 + d[..., 1] ** 2)
     return 2.0 * np.sqrt(3.0) * jnp.abs(_cross2(b, c)) / jnp.where(sides2 > 0, sides2, 1.0)
 
 
@@ -178,7 +180,8 @@ def _circumcentre(p):
     """
     b, c = p[1] - p[0], p[2] - p[0]
     n = jnp.stack([-b[1], b[0]])
-    l1 = jnp.dot(c, c - b) / (2.0 * _cross2(b, c))
+    # c . (c - b) written out: under vmap jnp.dot is a batched dot, a loop of tiny GEMMs on XLA:CPU
+    l1 = (c[0] * (c[0] - b[0]) + c[1] * (c[1] - b[1])) / (2.0 * _cross2(b, c))
     return p[0] + 0.5 * b + l1 * n
 
 
@@ -284,8 +287,11 @@ def triangulate(ranges, beam_angles_rad, mount_offsets=None, *, pipe_radius=None
         _, ey, ez = _body_to_earth(_trig(att[0], att[1], att[2]), mount_x, points[:, 0], points[:, 1])
         points = jnp.stack([ey, ez], axis=-1)
 
-    triples = np.array(list(itertools.combinations(range(n), 3)))
-    quality = jnp.max(_triangle_quality(points[triples]))
+    if n == 3:  # one triangle: no gather (a batched gather is slow on XLA:CPU)
+        quality = _triangle_quality(points)
+    else:
+        triples = np.array(list(itertools.combinations(range(n), 3)))
+        quality = jnp.max(_triangle_quality(points[triples]))
     valid = jnp.all(beam_ok) & (quality >= min_quality)
 
     # second where: an invalid reading is swapped for points on a centred circle before any division
