@@ -182,7 +182,7 @@ def sensors_init(params: Sensors, plant0: PlantState, pipe: Pipe, key) -> Sensor
     r0 = wall_distances(pipe, params.sonars, plant0.eta)
     return SensorState(
         imu=imu_init(params.imu, plant0.eta, key),
-        hampel=hampel_init(params.hampel, b, r0, dtype),
+        hampel=hampel_init(params.hampel, b, r0, dtype, prefill=True),  # readings at rest before the run
         sliding=sliding_init(params.sliding, 2, start, dtype),
         kalman=kalman_init(params.kalman, start, accel_to_pipe(plant0.eta[3:6], plant0.nu[:3]),
                            position_std=0.01, velocity_std=0.01),
@@ -230,6 +230,20 @@ def _sonar_readings(params: Sensors, pipe: Pipe, eta, noise: SensorNoise):
     return reading, ~dropped
 
 
+def _stage(*values):
+    """End of a stage of the chain (IMU, sonar readings, Hampel, triangulation): no fusion across it.
+
+    Without the barriers XLA:CPU fuses consecutive stages into the loops of
+    their multi-element outputs (the (3,) ranges, the (3, 2) wall points) and
+    recomputes the shared terms (trig, rotations) once per output element.
+    Measured in a 2048-run batched rollout with calls alternating: the chain
+    added 44 % to the rollout without them and 26 % with them (the plant's
+    RK4 stages use the same device, see :mod:`jaxauv.plant`).  Values and
+    gradients are unchanged.
+    """
+    return jax.lax.optimization_barrier(values)
+
+
 def sensors_step(params: Sensors, state: SensorState, inputs: tuple[PlantState, Pipe], key=None, *,
                  noise: SensorNoise | None = None):
     """One control tick of the chain.  Returns ``(state, (measurement (5,), info))``.
@@ -253,24 +267,28 @@ def sensors_step(params: Sensors, state: SensorState, inputs: tuple[PlantState, 
     else:
         att_state, attitude = attitude_filter_step(params.attitude_filter, state.attitude,
                                                    (attitude, reading.rates))
+    imu_state, reading, attitude, att_state = _stage(imu_state, reading, attitude, att_state)
 
-    ranges, echo = _sonar_readings(params, pipe, plant.eta, noise)
-    due = (state.tick % params.sonar_every) == 0
-    hampel, filtered = hampel_step(params.hampel, state.hampel, ranges, echo & due)
-    hampel = jax.tree.map(lambda new, old: jnp.where(due, new, old), hampel, state.hampel)
+    ranges, echo = _stage(*_sonar_readings(params, pipe, plant.eta, noise))
+    # every tick when sonar_every == 1: a Python True, so the holds below cost nothing
+    due = True if params.sonar_every == 1 else (state.tick % params.sonar_every) == 0
+    hampel, filtered = _stage(*hampel_step(params.hampel, state.hampel, ranges, echo & due))
+    if params.sonar_every > 1:
+        hampel = jax.tree.map(lambda new, old: jnp.where(due, new, old), hampel, state.hampel)
     ok = hampel.accepted & due
     fix, valid = triangulate(filtered, params.nominal.angles, params.nominal.mounts,
                              pipe_radius=pipe.radius, previous=state.fix, valid_mask=ok,
                              min_range=params.nominal.min_range, max_range=params.nominal.max_range,
                              attitude=attitude)
     valid = valid & due
-    fix = jnp.where(valid, fix - params.bias_correction, state.fix)
+    fix, valid = _stage(jnp.where(valid, fix - params.bias_correction, state.fix), valid)
 
     sliding, kalman = state.sliding, state.kalman
     if params.estimator == "sliding":
         sliding, estimate = sliding_step(params.sliding, state.sliding, fix, valid)
-        sliding = jax.tree.map(lambda new, old: jnp.where(due, new, old), sliding, state.sliding)
-        estimate = jnp.where(due, estimate, state.estimate)
+        if params.sonar_every > 1:
+            sliding = jax.tree.map(lambda new, old: jnp.where(due, new, old), sliding, state.sliding)
+            estimate = jnp.where(due, estimate, state.estimate)
     elif params.estimator == "kalman":
         accel = accel_to_pipe(attitude, reading.accel)
         kalman, est = kalman_step(params.kalman, state.kalman, fix, accel, valid)
