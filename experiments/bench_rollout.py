@@ -154,7 +154,28 @@ def bench_batched(vehicle, gains, scenario, batch, repeats, devices=1, sensors=F
     spread = float(jnp.max(jnp.std(traj.eta[:, -1, :], axis=0)))
     return dict(steps=steps, batch=batch, compile_s=compile_s, median_s=med, times=times,
                 cores_used=float(np.sum(cpu) / np.sum(times)),
-                steps_per_s=batch * steps / med, final_eta_spread=spread)
+                steps_per_s=batch * steps / med, final_eta_spread=spread,
+                call=lambda: jax.block_until_ready(compiled(setpoints, keys)))
+
+
+def interleaved_overheads(base, others, rounds):
+    """Median over ``rounds`` of (time of each of ``others`` / time of ``base``) - 1, calls alternating.
+
+    The sensor chain's cost is a ratio of two rollouts; timed in separate
+    blocks it moved by +-20 points with the machine's load, while in
+    alternating calls both see the same load.
+    """
+    ratios = {name: [] for name in others}
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        base()
+        t_base = time.perf_counter() - t0
+        for name, call in others.items():
+            t0 = time.perf_counter()
+            call()
+            ratios[name].append((time.perf_counter() - t0) / t_base - 1.0)
+    return {name: dict(median_pct=100.0 * float(np.median(r)), pct=[100.0 * x for x in r])
+            for name, r in ratios.items()}
 
 
 def bench_controller(vehicle, gains, scenario, calls):
@@ -183,6 +204,9 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=4096, help="scenarios in the vmapped rollout (default 4096)")
     ap.add_argument("--repeats", type=int, default=5, help="timed runs for NumPy and single JAX (median)")
     ap.add_argument("--batch-repeats", type=int, default=3, help="timed runs of the batched rollout (median)")
+    ap.add_argument("--overhead-rounds", type=int, default=5,
+                    help="alternating rounds (plain, sensors, sensors without the attitude filter) for the "
+                         "sensor chain's added time (median of the per-round ratios)")
     ap.add_argument("--numpy-duration", type=float, default=5.0, help="horizon of the NumPy run [s]")
     ap.add_argument("--controller-calls", type=int, default=2000)
     ap.add_argument("--host-devices", type=int, default=_N_HOST,
@@ -207,6 +231,9 @@ def main(argv=None):
                                     sensors=True)
     batched_raw_attitude = bench_batched(vehicle, gains, scenario, args.batch, args.batch_repeats, devices=n_dev,
                                          sensors=True, attitude_filter=False)
+    overhead = interleaved_overheads(batched["call"], {"sensors": batched_sensors["call"],
+                                                        "raw_attitude": batched_raw_attitude["call"]},
+                                     args.overhead_rounds)
     total_s = time.perf_counter() - t_start
     load_end = os.getloadavg()
 
@@ -223,9 +250,9 @@ def main(argv=None):
         "controller_step_jit_median_us": ctrl["jax.jit"]["median_us"],
         "numpy_over_jax_batched_ratio": batched["steps_per_s"] / npy["steps_per_s"],
         "jax_batched_sensors_steps_per_s": batched_sensors["steps_per_s"],
-        "sensor_chain_added_time_pct": 100.0 * (batched_sensors["median_s"] / batched["median_s"] - 1.0),
-        "sensor_chain_without_attitude_filter_added_time_pct":
-            100.0 * (batched_raw_attitude["median_s"] / batched["median_s"] - 1.0),
+        "sensor_chain_added_time_pct": overhead["sensors"]["median_pct"],
+        "sensor_chain_without_attitude_filter_added_time_pct": overhead["raw_attitude"]["median_pct"],
+        "sensor_chain_added_time_pct_rounds": overhead["sensors"]["pct"],
         "load_average_1min": [load_start[0], load_end[0]],
     }
     if args.json:
@@ -260,6 +287,9 @@ def main(argv=None):
           f"batched/single throughput {batched['steps_per_s'] / single['steps_per_s']:.2f}x, "
           f"spread of final eta across the batch {batched['final_eta_spread']:.3g}, "
           f"CPU cores busy during the batched calls {batched['cores_used']:.2f} of {os.cpu_count()}")
+    print(f"sensor chain added time, {args.overhead_rounds} alternating rounds: median "
+          f"{overhead['sensors']['median_pct']:.1f} % (rounds {', '.join(f'{x:.0f}' for x in overhead['sensors']['pct'])}),"
+          f" without the attitude filter {overhead['raw_attitude']['median_pct']:.1f} %")
     for name, r in ctrl.items():
         print(f"controller_step via {name:<18} median {r['median_us']:7.1f} us   p99 {r['p99_us']:7.1f} us "
               f"({args.controller_calls} calls)")
