@@ -192,29 +192,51 @@ def sensors_init(params: Sensors, plant0: PlantState, pipe: Pipe, key) -> Sensor
 
 
 class SensorNoise(eqx.Module):
-    """The random numbers one tick of the chain uses (standard normal / uniform [0, 1))."""
+    """The random numbers one tick of the chain uses (standard normal / uniform (0, 1))."""
 
     imu: jax.Array
     """(4, 3) IMU attitude, rate, acceleration and drift normals."""
     normals: jax.Array
     """(B + 1,) sonar range normals, then the surge-speed normal."""
     uniforms: jax.Array
-    """(2 B,) sonar dropout, then spike uniforms."""
+    """(B,) one uniform per sonar: below ``dropout`` no echo, in the next ``spike`` a spike."""
+
+
+#: Resolution of the chain's uniforms: two per 32-bit PRNG word.
+UNIFORM_BITS = 16
+
+
+def _uniforms(key, shape, n, dtype):
+    """(shape + (n,)) uniforms on the open interval (0, 1), at 2^-16 resolution, two per PRNG word.
+
+    The counter-based PRNG (threefry) is the chain's largest single cost in a
+    large batch; the sensor model needs no more than 16 bits per number (a
+    normal from such a uniform reaches 4.42 sigma, the float32 one of
+    ``jax.random.normal`` 5.3 sigma; the mass beyond 4.42 sigma is 1e-5).
+    """
+    words = jax.random.bits(key, shape + ((n + 1) // 2,), jnp.uint32)
+    halves = jnp.concatenate([words >> UNIFORM_BITS, words & ((1 << UNIFORM_BITS) - 1)], axis=-1)[..., :n]
+    return (halves.astype(dtype) + 0.5) * (1.0 / (1 << UNIFORM_BITS))
+
+
+def _normals(u):
+    """Standard normals from (0, 1) uniforms by the inverse CDF (what jax.random.normal does)."""
+    return np.sqrt(2.0).astype(u.dtype) * jax.lax.erf_inv(2.0 * u - 1.0)
 
 
 def draw_noise(params: Sensors, key, shape=(), dtype=None) -> SensorNoise:
-    """The noise of ``shape`` ticks (e.g. ``(ticks,)``) in three PRNG calls.
+    """The noise of ``shape`` ticks (e.g. ``(ticks,)``) from one PRNG call.
 
     Drawing a whole rollout's noise at once, rather than per tick inside the
-    scan, is what keeps the chain cheap in large batches (the PRNG was most of
-    its cost).
+    scan, and 16 bits per number (:func:`_uniforms`), is what keeps the chain
+    cheap in large batches: the PRNG was most of its cost.
     """
     dtype = params.range_noise.dtype if dtype is None else dtype
     b = params.sonars.angles.shape[0]
-    k1, k2, k3 = jax.random.split(key, 3)
-    return SensorNoise(imu=jax.random.normal(k1, shape + (4, 3), dtype),
-                       normals=jax.random.normal(k2, shape + (b + 1,), dtype),
-                       uniforms=jax.random.uniform(k3, shape + (2 * b,), dtype))
+    n_normal = 12 + b + 1
+    u = _uniforms(key, shape, n_normal + b, dtype)
+    z = _normals(u[..., :n_normal])
+    return SensorNoise(imu=z[..., :12].reshape(shape + (4, 3)), normals=z[..., 12:], uniforms=u[..., n_normal:])
 
 
 def _sonar_readings(params: Sensors, pipe: Pipe, eta, noise: SensorNoise):
@@ -224,8 +246,9 @@ def _sonar_readings(params: Sensors, pipe: Pipe, eta, noise: SensorNoise):
     noisy = (true + params.range_noise * noise.normals[:b]) * params.sound_speed_ratio
     if params.quantise:
         noisy = jnp.round(noisy / params.range_lsb) * params.range_lsb
-    dropped = noise.uniforms[:b] < params.dropout
-    spiked = noise.uniforms[b:] < params.spike
+    # one uniform per reading: the two events are exclusive (a dropped echo cannot also spike)
+    dropped = noise.uniforms < params.dropout
+    spiked = ~dropped & (noise.uniforms < params.dropout + params.spike)
     reading = jnp.where(spiked, params.sonars.max_range, noisy)
     return reading, ~dropped
 

@@ -82,3 +82,26 @@ def test_filter_range_named_for_batched_gains(vehicle32):
     sc = jaxauv.make_scenario(SET1, duration=1.0)
     with pytest.raises(ValueError, match="yaw"):
         jaxauv.simulate_batch(vehicle32, gains, sc, in_axes=(None, 0, None))
+
+
+def test_noise_draw_statistics():
+    """draw_noise: standard normals (16-bit inverse CDF), open-interval uniforms, exclusive dropout/spike."""
+    from jaxauv.sensors import UNIFORM_BITS, _sonar_readings, draw_noise
+    from jaxauv.sonar import make_pipe
+    params = make_sensors(dropout=0.05, spike=0.02)
+    noise = jax.jit(lambda k: draw_noise(params, k, (20000,)))(jax.random.key(3))
+    z = np.concatenate([np.asarray(noise.imu).reshape(20000, -1), np.asarray(noise.normals)], axis=1)
+    n = z.size  # 320 000 normals: the mean's std is 1.8e-3, the std's 1.3e-3
+    assert abs(z.mean()) < 0.01 and abs(z.std() - 1.0) < 0.01
+    assert abs(np.mean(np.abs(z) > 1.959964) - 0.05) < 0.002  # the two-sided 5 % tail
+    assert np.abs(z).max() < 4.43 and n > 3e5  # the 16-bit inverse CDF ends at 4.42 sigma
+    u = np.asarray(noise.uniforms)
+    assert u.min() > 0.0 and u.max() < 1.0
+    np.testing.assert_allclose(u * (1 << UNIFORM_BITS) % 1.0, 0.5)  # cell centres of 2^-16 cells
+    # the channels are independent: no correlation between neighbouring numbers of a tick
+    assert np.max(np.abs(np.corrcoef(z[:, :6].T) - np.eye(6))) < 0.02
+    eta = jnp.zeros(6)
+    ranges, echo = jax.vmap(lambda nz: _sonar_readings(params, make_pipe(0.4), eta, nz))(noise)
+    dropped, spiked = ~np.asarray(echo), np.asarray(ranges) >= float(params.sonars.max_range)
+    assert abs(dropped.mean() - 0.05) < 0.004 and abs(spiked.mean() - 0.02) < 0.003
+    assert not (dropped & spiked).any()
