@@ -13,8 +13,9 @@ Runs, on the hard switching logic and perfect sensing:
 and the recommended gains again with the sensor chain on (IMU + sonar
 triangulation, fused by the Kalman filter or by the paper's 15 s sliding
 average).  Prints per-axis 2 % settling time and overshoot, measured on the
-true state, beside the paper's ~40 s, and writes comparison figures when --out
-is given.
+true state, beside the paper's ~40 s, and for the sensor runs where the final
+error comes from (the controller's offset in its own measurement, and the
+estimator's bias and noise); writes comparison figures when --out is given.
 """
 
 import argparse
@@ -56,6 +57,30 @@ def surge_hold(traj, after=20.0):
     return {"max_abs_u_after_20s_mps": float(np.max(np.abs(u[t >= after]))), "final_u_mps": float(u[-1])}
 
 
+AXES4 = (("sway_m", 1), ("heave_m", 2), ("pitch_rad", 3), ("yaw_rad", 4))
+
+
+def error_split(traj, setpoint, window=20.0):
+    """Over the last ``window`` seconds, where the true state's error comes from (sensor runs).
+
+    true - setpoint = (measurement - setpoint) + (true - measurement): the first
+    part is what the controller leaves in the signal it sees (its own
+    steady-state offset), the second the estimator's error.  Means, and the
+    estimator error's standard deviation, per axis [m, rad].
+    """
+    t = np.asarray(traj.t)
+    last = t >= t[-1] - window + 1e-9
+    meas = np.asarray(traj.measurement, np.float64)[last]
+    eta = np.asarray(traj.eta, np.float64)[last]
+    truth = np.stack([eta[:, 1], eta[:, 2], eta[:, 4], eta[:, 5]], -1)
+    sp = np.asarray(setpoint, np.float64)[[1, 2, 3, 4]]
+    ctrl = meas[:, [1, 2, 3, 4]] - sp
+    est = meas[:, [1, 2, 3, 4]] - truth
+    return {name: {key: float(v[i]) for i, (key, _) in enumerate(AXES4)}
+            for name, v in (("controller_offset", ctrl.mean(0)), ("estimator_bias", est.mean(0)),
+                            ("estimator_std", est.std(0)))}
+
+
 def run(duration):
     vehicle = jaxauv.paper_vehicle()
     results, trajs = {}, {}
@@ -67,6 +92,8 @@ def run(duration):
             m["surge"] = surge_hold(tr)
             settles = [m[a]["settling_time_s"] for a in ("sway", "heave", "pitch", "yaw")]
             m["all_settled_s"] = None if any(s is None for s in settles) else max(settles)
+            if "sensors" in opts:
+                m["error_split_last_20s"] = error_split(tr, sp)
             results.setdefault(name, {})[sname] = m
             trajs[(name, sname)] = tr
     return results, trajs
@@ -109,6 +136,13 @@ def main():
             print(f"  {sname:5s} surge  max|u| after 20 s = {s['max_abs_u_after_20s_mps']:.4f} m/s; "
                   f"all four settled by {fmt(m['all_settled_s'])} s; min wall clearance "
                   f"{m['min_wall_clearance_m']:+.3f} m")
+            if "error_split_last_20s" in m:
+                split = m["error_split_last_20s"]
+                scale = {"sway_m": (1e3, "mm"), "heave_m": (1e3, "mm"), "pitch_rad": (np.degrees(1.0), "deg"),
+                         "yaw_rad": (np.degrees(1.0), "deg")}
+                for part in ("controller_offset", "estimator_bias", "estimator_std"):
+                    vals = ", ".join(f"{k.split('_')[0]} {split[part][k] * f:+.2f} {u}" for k, (f, u) in scale.items())
+                    print(f"  {sname:5s} last 20 s, {part.replace('_', ' '):17s}: {vals}")
 
 
 if __name__ == "__main__":
