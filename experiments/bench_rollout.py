@@ -16,6 +16,10 @@
   ``--batch-repeats`` calls (the compiled function is called directly, no
   extra warm-up call, because one call at batch 4096 takes tens of seconds
   on a 2-core CPU).
+* Sensor chain: the same batched rollout with the sensor chain on, with and
+  without the attitude filter; its added time (``sensor_chain_added_time_pct``)
+  is the median over ``--overhead-rounds`` rounds of alternating calls
+  (plain, sensors, sensors without the filter) of the per-round time ratio.
 * controller_step: called from Python on one state, ``block_until_ready``
   after each call; median and p99 over ``--controller-calls`` calls, through
   ``jaxauv.controller.compile_controller`` (parameters baked in, AOT, flat
