@@ -1,6 +1,6 @@
 """Paper Table X in simulation: 5 deg pitch, 5 deg yaw and both, paper gains vs tuned gains.
 
-    python experiments/tune_gains.py [--json] [--tuned FILE] [--steps N] [--out FILE] [--seeds 10]
+    python experiments/tune_gains.py [--json] [--tuned FILE] [--steps N] [--out FILE] [--seeds 10] [--first-seed 0]
 
 Tunes the pitch and yaw gains (8 free) by gradients through the closed loop, in
 the two stages the shipped gains came from (the paper vehicle with seeds 0-2 and
@@ -10,8 +10,8 @@ sets, the file's noise seeds),
 starting from the hand-tuned gains of the core issue, unless ``--tuned``
 gives a gains file to evaluate instead.  Every figure printed is measured on
 the hard switching logic with the quantised sensor chain, on the true state:
-seed 0 (the file's seed) in the table, and the median and worst over
-``--seeds`` seeds (0..n-1; the tuner saw the file's seeds) below it, then
+the first evaluation seed in the table, and the median and worst over
+``--seeds`` seeds (``--first-seed`` on, default 0..n-1; the tuner saw the file's seeds) below it, then
 the same gains on the other Table II sets against the relaxed targets.  The paper's
 REF column and refs [22], [23] are quoted from its Table X.  The bang-bang
 time is the model's own lower bound (jaxauv.evaluate.bang_bang_time).
@@ -53,7 +53,7 @@ def _row(rep, i, k):
 
 
 def summarise(rep, n_cases, n_seeds):
-    """Per case and stepped axis: seed-0 metrics, median and worst over the seeds, pass count."""
+    """Per case and stepped axis: first-seed metrics, median and worst over the seeds, pass count."""
     out = {}
     for c in range(n_cases):
         idx = [c * n_seeds + s for s in range(n_seeds)]
@@ -80,7 +80,9 @@ def main():
     ap.add_argument("--steps", type=int, help="optimiser steps of stage 1 (default: the file's)")
     ap.add_argument("--steps2", type=int, default=120, help="optimiser steps of stage 2 (all Table II sets)")
     ap.add_argument("--out", help="write the tuned gains here")
-    ap.add_argument("--seeds", type=int, default=10, help="evaluation seeds 0..n-1")
+    ap.add_argument("--seeds", type=int, default=10, help="number of evaluation seeds")
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="first evaluation seed (e.g. past the ones a tuning file used)")
     args = ap.parse_args()
 
     spec = io.load_tuning(SCENARIO)
@@ -107,23 +109,24 @@ def main():
         if args.out:
             io.save_gains(tuned, args.out)
 
-    batch = make_batch(spec.cases, spec.plants[:1], range(args.seeds))
+    eval_seeds = range(args.first_seed, args.first_seed + args.seeds)
+    batch = make_batch(spec.cases, spec.plants[:1], eval_seeds)
     results = {name: summarise(verify(g, batch), len(spec.cases), args.seeds)
                for name, g in (("paper", paper), ("hand_tuned", hand), ("tuned", tuned))}
     # the same tuned gains on every Table II set, against the relaxed targets (2x settle, 15 % overshoot)
     robust = {}
     for pname, veh in spec.plants[1:]:
         rb = make_batch([(n, s, t.relaxed(spec.robust_settle_factor, spec.robust_overshoot_pct))
-                         for n, s, t in spec.cases], [(pname, veh)], range(args.seeds))
+                         for n, s, t in spec.cases], [(pname, veh)], eval_seeds)
         robust[pname] = summarise(verify(tuned, rb), len(spec.cases), args.seeds)
     bb = {axis: bang_bang_time(spec.vehicle, axis, math.radians(5.0)) for axis in ("pitch", "yaw")}
     doc = {"results": results, "robust_sets": robust, "bang_bang_time_s": bb, "table_x": TABLE_X, "tuning": tuning,
-           "tuned_gains": tuned.to_dict(), "seeds": args.seeds}
+           "tuned_gains": tuned.to_dict(), "seeds": args.seeds, "first_seed": args.first_seed}
     if args.json:
         print(json.dumps(doc, allow_nan=False))
         return
     single = {"pitch": "pitch 5 deg", "yaw": "yaw 5 deg"}
-    print("Table X, simulated (hard logic, sensors on, seed 0; paper columns quoted):")
+    print(f"Table X, simulated (hard logic, sensors on, seed {args.first_seed}; paper columns quoted):")
     head = f"{'criterion':18s} {'REF':>6s} {'[22]':>6s} {'[23]':>6s} {'paperG':>7s} {'hand':>7s} {'tuned':>7s}"
     for j, axis in enumerate(("pitch", "yaw")):
         print(f"\n{axis.upper()}\n{head}")
@@ -136,7 +139,8 @@ def main():
         t = results["tuned"][single[axis]][axis]
         print(f"bang-bang minimum {bb[axis]:.2f} s; tuned settles in {t['seed0']['settling_time_s'] or float('nan'):.2f} s "
               f"= {(t['seed0']['settling_time_s'] or float('nan')) / bb[axis]:.2f}x it")
-    print(f"\nOver {args.seeds} noise seeds (median / worst; the tuner saw seeds {list(spec.seeds)}):")
+    print(f"\nOver {args.seeds} noise seeds {args.first_seed}-{args.first_seed + args.seeds - 1} "
+          f"(median / worst; the tuner saw seeds {list(spec.seeds)}):")
     for g in ("paper", "hand_tuned", "tuned"):
         for case, entry in results[g].items():
             f = lambda x, p: "never" if x is None else f"{x:.{p}f}"  # noqa: E731
