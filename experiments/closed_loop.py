@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 import jaxauv
-from jaxauv.evaluate import run_metrics
+from jaxauv.evaluate import error_split, run_metrics
 from jaxauv.io import paper_gains, recommended_gains
 from jaxauv.sensors import make_sensors
 
@@ -57,30 +57,6 @@ def surge_hold(traj, after=20.0):
     return {"max_abs_u_after_20s_mps": float(np.max(np.abs(u[t >= after]))), "final_u_mps": float(u[-1])}
 
 
-AXES4 = (("sway_m", 1), ("heave_m", 2), ("pitch_rad", 3), ("yaw_rad", 4))
-
-
-def error_split(traj, setpoint, window=20.0):
-    """Over the last ``window`` seconds, where the true state's error comes from (sensor runs).
-
-    true - setpoint = (measurement - setpoint) + (true - measurement): the first
-    part is what the controller leaves in the signal it sees (its own
-    steady-state offset), the second the estimator's error.  Means, and the
-    estimator error's standard deviation, per axis [m, rad].
-    """
-    t = np.asarray(traj.t)
-    last = t >= t[-1] - window + 1e-9
-    meas = np.asarray(traj.measurement, np.float64)[last]
-    eta = np.asarray(traj.eta, np.float64)[last]
-    truth = np.stack([eta[:, 1], eta[:, 2], eta[:, 4], eta[:, 5]], -1)
-    sp = np.asarray(setpoint, np.float64)[[1, 2, 3, 4]]
-    ctrl = meas[:, [1, 2, 3, 4]] - sp
-    est = meas[:, [1, 2, 3, 4]] - truth
-    return {name: {key: float(v[i]) for i, (key, _) in enumerate(AXES4)}
-            for name, v in (("controller_offset", ctrl.mean(0)), ("estimator_bias", est.mean(0)),
-                            ("estimator_std", est.std(0)))}
-
-
 def run(duration):
     vehicle = jaxauv.paper_vehicle()
     results, trajs = {}, {}
@@ -93,7 +69,7 @@ def run(duration):
             settles = [m[a]["settling_time_s"] for a in ("sway", "heave", "pitch", "yaw")]
             m["all_settled_s"] = None if any(s is None for s in settles) else max(settles)
             if "sensors" in opts:
-                m["error_split_last_20s"] = error_split(tr, sp)
+                m["error_split_last_20s"] = error_split(tr, 20.0)
             results.setdefault(name, {})[sname] = m
             trajs[(name, sname)] = tr
     return results, trajs
@@ -138,12 +114,13 @@ def main():
                   f"{m['min_wall_clearance_m']:+.3f} m")
             if "error_split_last_20s" in m:
                 split = m["error_split_last_20s"]
-                scale = {"sway_m": (1e3, "mm"), "heave_m": (1e3, "mm"), "pitch_rad": (np.degrees(1.0), "deg"),
-                         "yaw_rad": (np.degrees(1.0), "deg")}
                 for part in ("controller_offset", "estimator_bias", "estimator_std"):
-                    vals = ", ".join(f"{k.split('_')[0]} {split[part][k] * f:+.2f} {u}" for k, (f, u) in scale.items())
-                    print(f"  {sname:5s} last 20 s, {part.replace('_', ' '):17s}: {vals}")
-
+                    vals = []
+                    for axis in ("sway", "heave", "pitch", "yaw"):
+                        (key, v), = [(k, x) for k, x in split[axis].items() if k.startswith(part)]
+                        unit = key.rsplit("_", 1)[1]
+                        vals.append(f"{axis} {v * 1e3:+.2f} mm" if unit == "m" else f"{axis} {v:+.2f} {unit}")
+                    print(f"  {sname:5s} last 20 s, {part.replace('_', ' '):17s}: {', '.join(vals)}")
 
 if __name__ == "__main__":
     main()

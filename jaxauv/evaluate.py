@@ -57,6 +57,32 @@ def trajectory_metrics(traj) -> dict:
     return out
 
 
+def error_split(traj, window_s: float = 20.0) -> dict:
+    """Where the final error of a run with sensors comes from, per axis, over its last ``window_s``.
+
+    true - setpoint = (measurement - setpoint) + (true - measurement): the
+    first part is what the controller leaves in the signal it acts on (its own
+    steady-state offset), the second is the estimator's error.  Returns
+    ``{axis: {"controller_offset_<unit>", "estimator_bias_<unit>",
+    "estimator_std_<unit>"}}`` (means, and the estimator error's standard
+    deviation) in the axis's file unit, against the final setpoint.  With
+    perfect sensing the estimator terms are zero.
+    """
+    t = np.asarray(traj.t, np.float64)
+    last = t >= t[-1] - window_s + 1e-9
+    sp = np.asarray(traj.setpoint, np.float64)[-1]
+    meas = np.asarray(traj.measurement, np.float64)[last]
+    out = {}
+    for k, axis in enumerate(AXES):
+        unit, scale = AXIS_UNITS[axis]
+        truth = axis_signal(traj, axis).astype(np.float64)[last]
+        est = meas[:, k] - truth
+        out[axis] = {f"controller_offset_{unit}": float(scale * np.mean(meas[:, k] - sp[k])),
+                     f"estimator_bias_{unit}": float(scale * np.mean(est)),
+                     f"estimator_std_{unit}": float(scale * np.std(est))}
+    return out
+
+
 def run_metrics(traj) -> dict:
     """Per-axis step metrics plus the run-level figures ``jaxauv evaluate`` and ``metrics.json`` report."""
     out = trajectory_metrics(traj)

@@ -229,3 +229,31 @@ def test_gradients_finite_and_masked():
     # d/dyf of 100 (max y - yf)/yf = -100 max y / yf^2.
     assert _f(g[0]) == pytest.approx(-100 * y.max(), rel=1e-9)
     assert np.isfinite(_f(g[1]))
+
+
+def test_error_split_recovers_planted_offsets():
+    """error_split: controller offset + estimator error = true error, each recovered exactly."""
+    from types import SimpleNamespace
+
+    from jaxauv.evaluate import error_split
+    n = 200
+    t = 0.1 * np.arange(n)
+    sp = np.array([0.05, 0.1, -0.1, np.radians(5.0), np.radians(-5.0)])
+    rng = np.random.default_rng(0)
+    est_bias = np.array([0.0, 0.001, -0.0005, np.radians(0.03), np.radians(-0.02)])
+    ctrl_off = np.array([0.002, -0.0015, 0.0008, np.radians(0.05), np.radians(0.01)])
+    noise = rng.normal(size=(n, 5)) * np.array([0.0, 0.001, 0.001, np.radians(0.03), np.radians(0.03)])
+    noise -= noise[100:].mean(0)  # zero mean over the window, so the means are exact
+    meas = sp + ctrl_off + 0 * t[:, None]
+    truth = meas - est_bias - noise
+    eta, nu = np.zeros((n, 6)), np.zeros((n, 6))
+    nu[:, 0], eta[:, 1], eta[:, 2], eta[:, 4], eta[:, 5] = truth.T
+    traj = SimpleNamespace(t=t, eta=eta, nu=nu, setpoint=np.tile(sp, (n, 1)), measurement=meas)
+    split = error_split(traj, window_s=10.0)  # the last 100 samples
+    deg = np.degrees(1.0)
+    for k, (axis, unit, scale) in enumerate([("surge", "mps", 1.0), ("sway", "m", 1.0), ("heave", "m", 1.0),
+                                             ("pitch", "deg", deg), ("yaw", "deg", deg)]):
+        e = split[axis]
+        np.testing.assert_allclose(e[f"controller_offset_{unit}"], scale * ctrl_off[k], atol=1e-12)
+        np.testing.assert_allclose(e[f"estimator_bias_{unit}"], scale * est_bias[k], atol=1e-12)
+        np.testing.assert_allclose(e[f"estimator_std_{unit}"], scale * noise[100:, k].std(), atol=1e-12)
