@@ -235,3 +235,15 @@ def test_cli_identify_non_finite_result_exits_3(tmp_path, capsys, logs, monkeypa
     monkeypatch.setattr(identify, "fit_coefficients", lambda *a, **k: ({"X_uu": float("nan")}, {}))
     code, err = _cli_error(tmp_path, capsys, ["--log", logs[0]])
     assert code == 3 and "non-finite" in err
+
+
+def test_fit_jet_geometry_recovers_planted_geometry(x64):
+    """Table V fit: open-loop velocities of a planted (A_1, A_7, L_J) are fitted back from another start."""
+    vehicle = jaxauv.paper_vehicle()
+    planted = (2.6e-5, 1.1e-5, 0.42)  # m^2, m^2, m: away from the fit's default start (2.0e-5, 1.4e-5, 0.3)
+    kw = dict(duration=12.0, dt=0.05)  # shorter and coarser than Table V's 40 s: the same map, cheaper
+    targets = identify.openloop_velocities(identify.with_geometry(vehicle, *planted), **kw)
+    params, history = identify.fit_jet_geometry(vehicle, targets, iterations=12, **kw)
+    got = [params[k] for k in identify.GEOMETRY_KEYS]
+    np.testing.assert_allclose(got, planted, rtol=1e-6)
+    assert history[-1][1] < 1e-12 < history[0][1]
