@@ -135,11 +135,9 @@ class Hampel(eqx.Module):
 
 class HampelState(eqx.Module):
     values: jax.Array
-    """(window, n) ring buffer of in-range samples [signal units]."""
+    """(window, n) shift register of each channel's last in-range samples, newest last [signal units]."""
     valid: jax.Array | None
     """(window, n) which buffer entries are filled; None for a window filled at start (always full)."""
-    index: jax.Array
-    """(n,) slot each channel's next in-range sample goes to."""
     last: jax.Array
     """(n,) last accepted value (the output while rejecting) [signal units]."""
     accepted: jax.Array
@@ -160,29 +158,11 @@ def hampel_init(params: Hampel, n_channels: int, initial=0.0, dtype=None, *, pre
     shape = (params.window, n_channels)
     if prefill:
         full = jnp.broadcast_to(jnp.asarray(initial, dtype), (n_channels,))
-        return HampelState(values=jnp.broadcast_to(full, shape), valid=None,
-                           index=jnp.zeros((n_channels,), jnp.int32), last=full,
+        return HampelState(values=jnp.broadcast_to(full, shape), valid=None, last=full,
                            accepted=jnp.zeros((n_channels,), bool))
     return HampelState(values=jnp.zeros(shape, dtype), valid=jnp.zeros(shape, bool),
-                       index=jnp.zeros((n_channels,), jnp.int32),
                        last=jnp.broadcast_to(jnp.asarray(initial, dtype), (n_channels,)),
                        accepted=jnp.zeros((n_channels,), bool))
-
-
-def _sorted_rows(v):
-    """Rows of a small (n, ch) array sorted along axis 0 by a compare-exchange network.
-
-    For the short Hampel windows this is elementwise min/max, which XLA:CPU
-    vectorises across a batch; ``jnp.sort`` there costs as much as the rest of
-    the sensor chain together.
-    """
-    rows = [v[i] for i in range(v.shape[0])]
-    n = len(rows)
-    for i in range(n):
-        for j in range(n - 1 - i):
-            a, b = rows[j], rows[j + 1]
-            rows[j], rows[j + 1] = jnp.minimum(a, b), jnp.maximum(a, b)
-    return rows
 
 
 def _merge_network(n):
@@ -207,14 +187,22 @@ def _merge_network(n):
     return [(a, b) for a, b in pairs if b < n]
 
 
-def _median_rows(v):
-    """Median along axis 0 of a small (n, ch) array, by a sorting network (elementwise min/max).
+def _sorted_rows(v):
+    """Rows of a small (n, ch) array sorted along axis 0 by :func:`_merge_network`.
 
-    XLA removes the comparators the middle row(s) do not depend on.
+    For the short Hampel windows this is elementwise min/max, which XLA:CPU
+    vectorises across a batch; ``jnp.sort`` there costs as much as the rest of
+    the sensor chain together.
     """
     rows = [v[i] for i in range(v.shape[0])]
     for a, b in _merge_network(len(rows)):
         rows[a], rows[b] = jnp.minimum(rows[a], rows[b]), jnp.maximum(rows[a], rows[b])
+    return rows
+
+
+def _median_rows(v):
+    """Median along axis 0 of a small (n, ch) array; XLA drops the comparators the middle rows do not need."""
+    rows = _sorted_rows(v)
     n = len(rows)
     return rows[n // 2] if n % 2 else 0.5 * (rows[n // 2 - 1] + rows[n // 2])
 
@@ -240,14 +228,13 @@ def hampel_step(params: Hampel, state: HampelState, x, valid=None) -> tuple[Hamp
     # index becomes a scatter, which cost as much as the whole rest of the sensor chain.
     shifted = jnp.concatenate([state.values[1:], x[None]], axis=0)
     values = jnp.where(ok[None], shifted, state.values)
-    index = jnp.where(ok, (state.index + 1) % params.window, state.index).astype(jnp.int32)
     if state.valid is None:  # prefilled: the window is always full (static), a plain median
         med = _median_rows(values)
         mad = _median_rows(jnp.abs(values - med))
         threshold = jnp.maximum(params.n_sigma * MAD_TO_SIGMA * mad, params.floor)
         accept = ok & (jnp.abs(x - med) <= threshold)
         y = jnp.where(accept, x, state.last)
-        return HampelState(values=values, valid=None, index=index, last=y, accepted=accept), y
+        return HampelState(values=values, valid=None, last=y, accepted=accept), y
     shifted_mask = jnp.concatenate([state.valid[1:], jnp.ones_like(ok)[None]], axis=0)
     mask = jnp.where(ok[None], shifted_mask, state.valid)
     med, count = _masked_median(values, mask)
@@ -258,7 +245,7 @@ def hampel_step(params: Hampel, state: HampelState, x, valid=None) -> tuple[Hamp
     threshold = jnp.maximum(params.n_sigma * MAD_TO_SIGMA * jnp.where(some, mad, 0.0), params.floor)
     accept = ok & (jnp.abs(x - med) <= threshold)
     y = jnp.where(accept, x, state.last)
-    return HampelState(values=values, valid=mask, index=index, last=y, accepted=accept), y
+    return HampelState(values=values, valid=mask, last=y, accepted=accept), y
 
 
 # ---------------------------------------------------------------------------------------- Kalman fusion
