@@ -114,6 +114,8 @@ def wrap_angle(a):
     pi = jnp.asarray(jnp.pi, a.dtype)
     # a / 2 pi may round onto the .5 boundary: one correction keeps the result inside [-pi, pi]
     return jnp.where(r > pi, r - 2 * pi, jnp.where(r < -pi, r + 2 * pi, r))
+
+
 _SIN_C = [(-1.0) ** n / __import__("math").factorial(2 * n + 1) for n in range(8)]  # up to r^15
 _COS_C = [(-1.0) ** n / __import__("math").factorial(2 * n) for n in range(9)]      # up to r^16
 
