@@ -32,6 +32,7 @@ from jaxauv.io import paper_gains, recommended_gains
 from jaxauv.sensors import make_sensors
 
 PIPE = 0.8  # m: the Table IV poses do not fit a 0.4 m pipe (docs/model.md)
+CURRENT = [-0.05, 0.0, 0.0]  # m/s, earth frame: the opposing flow of Table IV
 SETS = {"set1": [0.0, 0.1, -0.1, np.radians(10.0), np.radians(5.0)],
         "set2": [0.0, -0.1, 0.1, np.radians(-10.0), np.radians(-5.0)]}
 
@@ -62,7 +63,7 @@ def run(duration):
     results, trajs = {}, {}
     for name, (gains, opts) in candidates().items():
         for sname, sp in SETS.items():
-            sc = jaxauv.make_scenario(sp, current=[-0.05, 0.0, 0.0], duration=duration, pipe_diameter=PIPE, **opts)
+            sc = jaxauv.make_scenario(sp, current=CURRENT, duration=duration, pipe_diameter=PIPE, **opts)
             tr = jaxauv.simulate(vehicle, gains, sc, key=jax.random.key(0))
             m = run_metrics(tr)
             m["surge"] = surge_hold(tr)

@@ -19,6 +19,7 @@ import json
 import jax
 import numpy as np
 
+from _args import seed_list
 from jaxauv import io
 from jaxauv.evaluate import AXIS_UNITS, axis_signal, error_split
 from jaxauv.jets import AXES
@@ -26,18 +27,11 @@ from jaxauv.simulate import simulate_batch
 from jaxauv.tune import make_batch
 
 
-def _seeds(text):
-    if "-" in text:
-        a, b = text.split("-")
-        return list(range(int(a), int(b) + 1))
-    return [int(x) for x in text.split(",")]
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", default="experiments/scenarios/table10.toml")
     ap.add_argument("--gains", default=None, help="gains JSON (default: the recommended gains)")
-    ap.add_argument("--seeds", type=_seeds, default=list(range(10)))
+    ap.add_argument("--seeds", type=seed_list, default=list(range(10)))
     ap.add_argument("--window-s", type=float, default=9.0)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()

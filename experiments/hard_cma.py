@@ -24,26 +24,19 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
+from _args import seed_list
 from jaxauv import io
 from jaxauv.tune import GainMap, make_batch, verify
 
 
-def _seeds(text):
-    if "-" in text:
-        a, b = text.split("-")
-        return list(range(int(a), int(b) + 1))
-    return [int(x) for x in text.split(",")]
-
-
 def score(report, targets, run_s):
+    # an axis is stepped where its overshoot is defined; an infinite target gives a zero term
+    stepped = np.isfinite(report.overshoot_pct)
     ts = np.nan_to_num(report.settling_time_s, nan=run_s + 5.0)
     os_ = np.nan_to_num(report.overshoot_pct, nan=0.0)
-    t_ts, t_os = np.asarray(targets.settling_time_s), np.asarray(targets.overshoot_pct)
-    scored = np.isfinite(report.settling_time_s) | np.isfinite(t_ts)
-    pen = np.where(np.isfinite(t_ts), np.maximum(ts - 0.9 * np.where(np.isfinite(t_ts), t_ts, 0.0), 0.0) ** 2, 0.0)
-    pen += np.where(np.isfinite(t_os), 10.0 * np.maximum(os_ - 0.9 * np.where(np.isfinite(t_os), t_os, 0.0), 0.0) ** 2,
-                    0.0)
-    per_member = np.sum(np.where(scored, pen, 0.0), axis=1)
+    pen = (np.maximum(ts - 0.9 * np.asarray(targets.settling_time_s), 0.0) ** 2
+           + 10.0 * np.maximum(os_ - 0.9 * np.asarray(targets.overshoot_pct), 0.0) ** 2)
+    per_member = np.sum(np.where(stepped, pen, 0.0), axis=1)
     return float(per_member.mean() + 0.3 * per_member.max() - 2.0 * np.sum(report.meets))
 
 
@@ -53,8 +46,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", default="experiments/scenarios/table10.toml")
     ap.add_argument("--gains", default=None, help="start gains (default: the recommended gains)")
-    ap.add_argument("--train-seeds", type=_seeds, default=list(range(8)))
-    ap.add_argument("--test-seeds", type=_seeds, default=list(range(10, 20)))
+    ap.add_argument("--train-seeds", type=seed_list, default=list(range(8)))
+    ap.add_argument("--test-seeds", type=seed_list, default=list(range(10, 20)))
     ap.add_argument("--seconds", type=float, default=240.0)
     ap.add_argument("--out", default=None)
     ap.add_argument("--json", action="store_true")

@@ -33,8 +33,11 @@ from jaxauv.io import recommended_gains
 from jaxauv.metrics import step_info
 from jaxauv.sensors import make_sensors
 
-SETS = np.array([[0.0, 0.1, -0.1, np.radians(10.0), np.radians(5.0)],
-                 [0.0, -0.1, 0.1, np.radians(-10.0), np.radians(-5.0)]])
+from _args import seed_list
+from closed_loop import CURRENT, PIPE
+from closed_loop import SETS as TABLE_IV
+
+SETS = np.array(list(TABLE_IV.values()))  # sets 1 and 2
 AXES = {"sway": (1, 1), "heave": (2, 2), "pitch": (4, 3), "yaw": (5, 4)}  # eta index, setpoint column
 FREE = np.array([1, 2])  # sway, heave
 NEVER_S = 60.0
@@ -44,17 +47,10 @@ TARGETS = {(True, "sway"): (18.0, 1.0), (True, "heave"): (18.0, 1.0), (True, "pi
            (False, "yaw"): (12.0, 10.0)}
 
 
-def _seeds(text):
-    if "-" in text:
-        a, b = text.split("-")
-        return list(range(int(a), int(b) + 1))
-    return [int(x) for x in text.split(",")]
-
-
 class Problem:
     def __init__(self):
         self.vehicle, self.base = jaxauv.paper_vehicle(), recommended_gains()
-        kw = dict(current=[-0.05, 0.0, 0.0], duration=60.0, pipe_diameter=0.8)
+        kw = dict(current=CURRENT, duration=60.0, pipe_diameter=PIPE)
         self.runs = {True: self._compile(jaxauv.make_scenario(SETS[0], sensors=make_sensors(), **kw)),
                      False: self._compile(jaxauv.make_scenario(SETS[0], **kw))}
 
@@ -133,8 +129,8 @@ def main():
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=240.0, help="CMA-ES wall-clock budget")
-    ap.add_argument("--train-seeds", type=_seeds, default=[0, 1, 2])
-    ap.add_argument("--test-seeds", type=_seeds, default=list(range(3, 10)))
+    ap.add_argument("--train-seeds", type=seed_list, default=[0, 1, 2])
+    ap.add_argument("--test-seeds", type=seed_list, default=list(range(3, 10)))
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     problem = Problem()

@@ -27,8 +27,10 @@ from jaxauv.io import recommended_gains
 from jaxauv.metrics import step_info
 from jaxauv.sensors import make_sensors
 
-SETS = np.array([[0.0, 0.1, -0.1, np.radians(10.0), np.radians(5.0)],
-                 [0.0, -0.1, 0.1, np.radians(-10.0), np.radians(-5.0)]])
+from closed_loop import CURRENT, PIPE
+from closed_loop import SETS as TABLE_IV
+
+SETS = np.array(list(TABLE_IV.values()))  # sets 1 and 2
 AXES = {"sway": ("eta", 1, 1), "heave": ("eta", 2, 2), "pitch": ("eta", 4, 3), "yaw": ("eta", 5, 4)}
 NOT_SETTLED_S = 99.0
 
@@ -44,7 +46,7 @@ def search(sway_i, heave_i, seeds, duration=60.0):
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *grid)
     out = {}
     for label, sensors, n_seeds in (("sensors", make_sensors(), seeds), ("perfect", None, 1)):
-        sc = jaxauv.make_scenario(SETS[0], current=[-0.05, 0.0, 0.0], duration=duration, pipe_diameter=0.8,
+        sc = jaxauv.make_scenario(SETS[0], current=CURRENT, duration=duration, pipe_diameter=PIPE,
                                   sensors=sensors)
         gi, si, ki = (a.ravel() for a in np.meshgrid(np.arange(len(combos)), np.arange(2), np.arange(n_seeds),
                                                      indexing="ij"))
