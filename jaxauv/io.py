@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import tomllib
 import typing
 from importlib import resources
 
 import numpy as np
 
+from ._atomic import atomic_write  # noqa: F401  (re-exported: io.atomic_write)
 from ._util import as_float
 from .jets import AXES
 from .pid import Gains
@@ -353,14 +353,6 @@ def gains_json(gains: Gains, path="gains") -> str:
 def save_gains(gains: Gains, path) -> None:
     """Write gains JSON atomically (a temporary file, then a rename)."""
     atomic_write(path, gains_json(gains, path))
-
-
-def atomic_write(path, data: str | bytes) -> None:
-    """Write a file whole or not at all: a temporary file beside it, then a rename."""
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "wb") as fh:
-        fh.write(data.encode() if isinstance(data, str) else data)
-    os.replace(tmp, path)
 
 
 CSV_COLUMNS = (["t_s", "x_m", "y_m", "z_m", "roll_deg", "pitch_deg", "yaw_deg", "u_mps", "v_mps", "w_mps",

@@ -507,7 +507,7 @@ def save_checkpoint(path, theta, opt_state, step, history, reached, seconds) -> 
     import io as _io
     import json
 
-    from .io import atomic_write
+    from ._atomic import atomic_write
 
     leaves = jax.tree.leaves(opt_state)
     buf = _io.BytesIO()
