@@ -146,3 +146,20 @@ def sincos(x):
     sin = jnp.where(q == 0, s, jnp.where(q == 1, c, jnp.where(q == 2, -s, -c)))
     cos = jnp.where(q == 0, c, jnp.where(q == 1, -s, jnp.where(q == 2, -c, s)))
     return sin, cos
+
+
+def decimal_period(period, dtype=np.float32) -> str:
+    """The shortest decimal text within a few ulps of ``period`` in ``dtype``: ``'0.1'`` for a float32
+    0.099999994 (0.01 * 10 in float32).  Sample times ``k * Ts`` are computed from it, exactly, at the edges."""
+    p = float(period)
+    tol = 8.0 * float(np.finfo(dtype).eps) * abs(p)
+    for digits in range(1, 18):
+        text = f"{p:.{digits}g}"
+        if abs(float(text) - p) <= tol:
+            return text
+    return repr(p)
+
+
+def tick_times(ticks: int, period, dtype=np.float32) -> np.ndarray:
+    """(ticks,) float64 sample times k * Ts, Ts the :func:`decimal_period` (no float32 accumulation)."""
+    return np.arange(ticks) * float(decimal_period(period, dtype))

@@ -10,6 +10,7 @@ import argparse
 import json
 import math
 import os
+import pathlib
 import sys
 import warnings
 from importlib import resources
@@ -20,6 +21,10 @@ from .jets import AXES
 
 EXIT_BAD_INPUT = 2
 EXIT_NONFINITE = 3
+EXIT_POOR_FIT = 4
+"""``identify``: the fit does not explain the logs; nothing is written."""
+#: Gain sets a ``--gains`` name (not a file) can choose.
+BUILTIN_GAINS = ("recommended", "paper")
 
 
 class _Fail(Exception):
@@ -36,18 +41,16 @@ def _load(args):
     from . import io
 
     path = args.scenario or _builtin_scenario_path()
-    vehicle, scenario, seed = io.load_scenario_with_seed(path)
+    vehicle, scenario = io.load_scenario(path)
     gains = _gains(args.gains, float(np.asarray(scenario.control_period)))
-    args.seed_value = seed
     return vehicle, scenario, gains, str(path)
 
 
-def _run(vehicle, scenario, gains, seed=0):
-    import jax
-
+def _run(vehicle, scenario, gains):
     from .simulate import simulate
 
-    traj = simulate(vehicle, gains, scenario, key=jax.random.key(seed))
+    # no key: the run draws from the scenario's own [sensors] seed, exactly as the Python API does
+    traj = simulate(vehicle, gains, scenario)
     for name in ("eta", "nu", "flows", "pump_flows"):
         if not np.all(np.isfinite(np.asarray(getattr(traj, name)))):
             raise _Fail(f"simulation produced non-finite {name}; nothing written", EXIT_NONFINITE)
@@ -64,36 +67,44 @@ def cmd_simulate(args):
     from . import io, plotting
 
     vehicle, scenario, gains, path = _load(args)
-    traj = _run(vehicle, scenario, gains, args.seed_value)
+    traj = _run(vehicle, scenario, gains)
     # everything is rendered in memory first, so a failure leaves no partial output
-    csv_text = io.trajectory_csv(traj)
-    metrics_text = json.dumps(_metrics(traj), indent=2, allow_nan=False) + "\n"
+    csv_text = io.trajectory_csv(traj, scenario)
+    metrics_text = io.json_text(_metrics(traj), traj.eta.dtype)
     title = f"{os.path.basename(path)} ({args.gains or 'recommended'} gains)"
     states_png = plotting.states_figure(traj, title)
     flows_png = plotting.flows_figure(traj, title)
-    os.makedirs(args.out, exist_ok=True)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     for name, data in (("trajectory.csv", csv_text), ("metrics.json", metrics_text),
                        ("states.png", states_png), ("flows.png", flows_png)):
-        io.atomic_write(os.path.join(args.out, name), data)
-    print(f"wrote {args.out}/trajectory.csv, metrics.json, states.png, flows.png")
+        io.atomic_write(out / name, data)
+    print(f"wrote {out / 'trajectory.csv'}, metrics.json, states.png, flows.png")
 
 
 def cmd_evaluate(args):
+    from . import io
+    from .evaluate import AXIS_UNITS, metric_names
+
     vehicle, scenario, gains, _ = _load(args)
-    metrics = _metrics(_run(vehicle, scenario, gains, args.seed_value))
+    traj = _run(vehicle, scenario, gains)
+    metrics = io.json_numbers(_metrics(traj), traj.eta.dtype)
     if args.json:
         print(json.dumps(metrics, allow_nan=False))
         return
-    print(f"{'axis':6s} {'rise_s':>8s} {'settle_s':>9s} {'OS_%':>7s} {'peak':>9s} {'t_peak':>7s} {'e_ss':>9s}")
+    print(f"{'axis':6s} {'unit':4s} {'rise_s':>8s} {'settle_s':>9s} {'OS_%':>7s} {'peak':>10s} {'t_peak_s':>8s} "
+          f"{'e_ss':>10s}")
     for axis, m in metrics.items():
         if axis not in AXES:
             continue
         if m is None:
             print(f"{axis:6s}  (no step)")
             continue
-        f = lambda x: "     n/a" if x is None else f"{x:8.3f}"  # noqa: E731
-        print(f"{axis:6s} {f(m['rise_time_s'])} {f(m['settling_time_s']):>9s} {f(m['overshoot_pct']):>7s} "
-              f"{f(m['peak']):>9s} {f(m['peak_time_s']):>7s} {f(m['steady_state_error']):>9s}")
+        rise, settle, os_, peak, t_peak, e_ss = (m[k] for k in metric_names(axis))
+        unit = AXIS_UNITS[axis][0]
+        f = lambda x, w=8: f"{'n/a':>{w}s}" if x is None else f"{x:{w}.3f}"  # noqa: E731
+        g = lambda x: f"{'n/a':>10s}" if x is None else f"{x:10.4g}"  # noqa: E731  4 significant digits
+        print(f"{axis:6s} {unit:4s} {f(rise)} {f(settle, 9)} {f(os_, 7)} {g(peak)} {f(t_peak)} {g(e_ss)}")
     print(f"min wall clearance {metrics['min_wall_clearance_m']:.4f} m, wall contact: {metrics['wall_contact']}, "
           f"sonar fixes {100 * metrics['sonar_fix_fraction']:.0f} % of ticks, controller faults "
           f"{metrics['controller_faults']}")
@@ -108,6 +119,9 @@ def _gains(name, period):
         gains, name = io.recommended_gains(), "recommended"
     elif name == "paper":
         gains = io.paper_gains()
+    elif not os.path.exists(name) and not name.lower().endswith(".json"):
+        raise io.ConfigError(f"--gains {name}: no such file, and not a built-in gain set "
+                             f"(choose {' or '.join(BUILTIN_GAINS)}, or give a gains JSON file)")
     else:
         gains = io.load_gains(name)
     try:
@@ -172,6 +186,8 @@ def cmd_tune(args):
     from .simulate import simulate
     from .tune import problem_from_spec, tune, verify
 
+    if args.resume and not args.checkpoint:
+        raise io.ConfigError("--resume: needs --checkpoint F.npz (the file to resume from)")
     spec = io.load_tuning(args.scenario)
     period = float(np.asarray(spec.scenario.control_period))
     gains0 = _gains(args.gains, period)
@@ -192,10 +208,10 @@ def cmd_tune(args):
     check_filter(gains, period)
     _print_report("before", before)
     _print_report("after", result.report)
-    outputs = {args.out: io.gains_json(gains)}
+    outputs = {args.out: io.gains_json(gains, args.out)}
     if args.plots:
         cases = []
-        key = jax.random.key(spec.seed)
+        key = jax.random.key(spec.seed)  # the file's seed, as a plain simulate of the file draws
         for name, scen, _ in spec.cases:
             stepped = [k for k in range(len(AXES))
                        if abs(float(np.asarray(scen.setpoint)[k]) - _initial_value(scen, k)) > 1e-9]
@@ -255,12 +271,9 @@ def cmd_identify(args):
     import jax
 
     from . import identify, io
-    from .vehicle import COEFFICIENT_SETS, paper_vehicle
+    from .vehicle import paper_vehicle
 
-    if args.coefficients not in COEFFICIENT_SETS:
-        raise io.ConfigError(f"--coefficients: unknown set {args.coefficients!r} "
-                             f"(choose {', '.join(COEFFICIENT_SETS)})")
-    if not all(math.isfinite(c) for c in args.current_mps):
+    if args.current_mps is not None and not all(math.isfinite(c) for c in args.current_mps):
         raise io.ConfigError(f"--current-mps: must be finite, got {args.current_mps}")
     if args.window_s is not None and not (math.isfinite(args.window_s) and args.window_s > 0):
         raise io.ConfigError(f"--window-s: must be finite and > 0, got {args.window_s}")
@@ -274,43 +287,61 @@ def cmd_identify(args):
             raise io.ConfigError(str(exc).splitlines()[0]) from None
     if not all(math.isfinite(v) for v in values.values()):
         raise _Fail("identification produced non-finite coefficients; nothing written", EXIT_NONFINITE)
-    io.atomic_write(args.out, json.dumps(values, indent=2, allow_nan=False) + "\n")
     print(identify.format_report(values, info))
+    problems = identify.fit_problems(info)
+    if problems:
+        raise _Fail("the fit does not explain the logs, nothing written: " + "; ".join(problems), EXIT_POOR_FIT)
+    io.atomic_write(args.out, json.dumps(io.json_numbers(values, np.float64), indent=2, allow_nan=False) + "\n")
     print(f"wrote {args.out} (paste its keys into a scenario's [vehicle] section)")
 
 
 def build_parser():
+    from .identify import JITTER_FRACTION
+    from .vehicle import COEFFICIENT_SETS
+
     p = argparse.ArgumentParser(prog="jaxauv", description="Differentiable simulator of the in-pipe AUV.")
     sub = p.add_subparsers(dest="command", required=True)
+    gains_help = (f"gains JSON file, or a built-in set: {' | '.join(BUILTIN_GAINS)} "
+                  "(paper = Table VI as printed; default recommended)")
     for name, helptext in (("simulate", "run a scenario and write CSV, metrics and figures"),
                            ("evaluate", "run a scenario and print its step metrics")):
         s = sub.add_parser(name, help=helptext)
         s.add_argument("--scenario", help="scenario TOML (default: built-in Table IV set 1)")
-        s.add_argument("--gains", help="gains JSON, 'paper' (Table VI) or 'recommended' (default)")
+        s.add_argument("--gains", help=gains_help)
         if name == "simulate":
-            s.add_argument("--out", required=True, help="output directory")
+            s.add_argument("--out", required=True,
+                           help="output directory (created): trajectory.csv, metrics.json, states.png, flows.png")
         else:
-            s.add_argument("--json", action="store_true")
+            s.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
     s = sub.add_parser("tune", help="tune PID gains by gradients through the closed loop, verify on the hard logic")
     s.add_argument("--scenario", required=True, help="tuning TOML: a scenario plus [targets], [tuning], [[cases]]")
     s.add_argument("--out", required=True, help="gains JSON to write")
-    s.add_argument("--gains", help="starting gains: JSON, 'paper' or 'recommended' (default)")
+    s.add_argument("--gains", help="starting " + gains_help)
     s.add_argument("--plots", help="directory for step_responses.png, loss.png and tuning.json")
     s.add_argument("--steps", type=int, help="optimiser steps (default: [tuning] steps)")
     s.add_argument("--checkpoint", help="checkpoint file (.npz), written every 10 steps")
-    s.add_argument("--resume", action="store_true", help="continue from --checkpoint if it exists")
+    s.add_argument("--resume", action="store_true", help="continue from --checkpoint if it exists (needs --checkpoint)")
     s = sub.add_parser("openloop", help="steady full-flow velocities (Table V)")
-    s.add_argument("--coefficients", default="paper", help="Table II set")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--coefficients", default="paper", choices=COEFFICIENT_SETS,
+                   help="Table II coefficient set (default paper)")
+    s.add_argument("--json", action="store_true", help="print the velocities as one JSON object")
     s = sub.add_parser("jets", help="the switching table derived from the jet geometry (Table III)")
-    s.add_argument("--json", action="store_true")
-    s = sub.add_parser("identify", help="fit Table II coefficients (and jet geometry) to logged trajectory.csv files")
+    s.add_argument("--json", action="store_true", help="print the table as one JSON object")
+    s = sub.add_parser("identify", help="fit Table II coefficients (and jet geometry) to logged trajectory.csv files",
+                       description="Fits on the logged times: sampling jitter up to "
+                                   f"{100 * JITTER_FRACTION:g} %% of the median period is accepted, longer gaps "
+                                   "end a fit window; non-monotonic time and non-finite values are refused. "
+                                   f"A fit that does not explain the logs exits with status {EXIT_POOR_FIT} "
+                                   "and writes nothing.")
     s.add_argument("--log", action="append", required=True, help="trajectory.csv to fit (repeat for several)")
     s.add_argument("--out", required=True, help="JSON file for the fitted [vehicle] keys")
-    s.add_argument("--coefficients", default="paper", help="Table II set to start from (default paper)")
+    s.add_argument("--coefficients", default="paper", choices=COEFFICIENT_SETS,
+                   help="Table II set to start from (default paper)")
     s.add_argument("--geometry", action="store_true", help="also fit A_1_m2, A_7_m2, L_J_m")
-    s.add_argument("--current-mps", nargs=3, type=float, default=[0.0, 0.0, 0.0], metavar=("X", "Y", "Z"),
-                   help="known water current, earth frame (default still water)")
+    s.add_argument("--current-mps", nargs=3, type=float, default=None, metavar=("X", "Y", "Z"),
+                   help="water current, earth frame [m/s], for logs that do not record it (a log's "
+                        "'# current_mps' line is used when present; a different value here is an error); "
+                        "default still water")
     s.add_argument("--window-s", type=float, help="multiple-shooting window length (default 10 s)")
     return p
 

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from ._util import tick_times
 from .jets import AXES
 from .metrics import step_info
 from .sensors import AXIS_STATE
@@ -22,20 +23,33 @@ def axis_signal(traj, axis: str) -> np.ndarray:
     return np.asarray(getattr(traj, field))[:, i]
 
 
+def sample_times(traj) -> np.ndarray:
+    """(N,) float64 tick times k * Ts with the decimal control period (``traj.t`` is k * Ts in the run's
+    float type, whose rounding would show as 15.099999 s in a float32 run's metrics)."""
+    t = np.asarray(traj.t)
+    if t.shape[0] < 2:
+        return t.astype(np.float64)
+    return tick_times(t.shape[0], t[1] - t[0], t.dtype)
+
+
 def _finite_or_none(x):
     x = float(x)
     return x if math.isfinite(x) else None
 
 
 def trajectory_metrics(traj) -> dict:
-    """``{axis: {rise_time_s, settling_time_s, overshoot_pct, peak, peak_time_s, steady_state_error} | None}``.
+    """``{axis: {rise_time_s, settling_time_s, overshoot_pct, peak_<u>, peak_time_s, steady_state_error_<u>} | None}``.
+
+    ``<u>`` is the axis's file unit (:data:`AXIS_UNITS`: ``mps`` for surge,
+    ``m`` for sway and heave, ``deg`` for pitch and yaw), so every number says
+    its unit (:func:`metric_names` lists the keys of an axis).
 
     Measured on the plant's true state against the final setpoint, relative to
     the step from the initial value; an axis whose setpoint equals its initial
     value has no step and gives ``None``.  Never-settled is ``None`` in JSON
     (NaN inside), never a made-up number.
     """
-    t = np.asarray(traj.t, np.float64)
+    t = sample_times(traj)
     sp = np.asarray(traj.setpoint, np.float64)
     out: dict = {}
     for k, axis in enumerate(AXES):
@@ -44,17 +58,18 @@ def trajectory_metrics(traj) -> dict:
         if abs(yf - y0) <= STEP_TOL:
             out[axis] = None
             continue
-        scale = AXIS_UNITS[axis][1]
+        unit, scale = AXIS_UNITS[axis]
         s = step_info(t, y * scale, y0 * scale, yf * scale)
-        out[axis] = {
-            "rise_time_s": _finite_or_none(s.rise_time),
-            "settling_time_s": _finite_or_none(s.settling_time),
-            "overshoot_pct": _finite_or_none(s.overshoot),
-            "peak": _finite_or_none(s.peak),
-            "peak_time_s": _finite_or_none(s.peak_time),
-            "steady_state_error": _finite_or_none(s.steady_state_error),
-        }
+        out[axis] = dict(zip(metric_names(axis), (_finite_or_none(x) for x in (
+            s.rise_time, s.settling_time, s.overshoot, s.peak, s.peak_time, s.steady_state_error))))
     return out
+
+
+def metric_names(axis: str) -> tuple:
+    """The keys of one axis's step metrics, units in the names (the peak and error in the axis's unit)."""
+    unit = AXIS_UNITS[axis][0]
+    return ("rise_time_s", "settling_time_s", "overshoot_pct", f"peak_{unit}", "peak_time_s",
+            f"steady_state_error_{unit}")
 
 
 def error_split(traj, window_s: float = 20.0) -> dict:

@@ -111,6 +111,9 @@ _FLOW_COLUMNS = tuple(f"Q{i}_lps" for i in range(1, 8))
 _ANGLES = slice(3, 6)
 #: Smallest per-channel noise level the weights assume [SI], so a noiseless channel cannot dominate.
 NOISE_FLOOR = 1e-6
+#: Sampling jitter accepted, as a fraction of the log's median period: each tick is replayed over its own
+#: logged duration; a longer step is a gap (no fit window spans it), a shorter one is refused.
+JITTER_FRACTION = 0.25
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,41 +125,73 @@ class LogData:
     flows: np.ndarray
     """(N, 7) pump flows delivered at the start of each tick [m^3/s]."""
     period: float
-    """Sample period of the log [s]."""
+    """Median sample period of the log [s]."""
     source: str = "log"
     """Name used in error messages (the file)."""
+    steps: np.ndarray | None = None
+    """(N-1,) logged duration of each tick [s] (None: all ``period``)."""
+    current: np.ndarray | None = None
+    """(3,) water current the log records (earth frame) [m/s], or None when it records none."""
+
+    def tick_durations(self) -> np.ndarray:
+        n = self.states.shape[0] - 1
+        return np.full(n, self.period) if self.steps is None else np.asarray(self.steps, np.float64)
 
 
 def log_data(columns, *, source="log") -> LogData:
     """A :class:`LogData` from the columns ``io.read_trajectory_csv`` returns (file units: degrees, L/s).
 
-    Raises ``ValueError`` whose message is ``source: column: what is wrong``.
+    Time: the fit replays each tick over its logged duration, so sampling
+    jitter up to :data:`JITTER_FRACTION` of the median period is fine; a
+    longer step is a gap that no fit window spans; time that does not increase
+    or a step shorter than the jitter allows is refused.  A ``current_mps``
+    entry (the log's ``# current_mps`` line) is kept as the log's current.
+    Raises ``ValueError`` whose message is ``source: row R: column: what is
+    wrong`` (R the file's line when the columns carry ``first_row``, else the
+    sample index).
     """
     for name in ("t_s",) + CHANNELS + _FLOW_COLUMNS:
         if name not in columns:
             raise ValueError(f"{source}: {name}: missing column")
     col = {name: np.asarray(columns[name], np.float64).ravel() for name in ("t_s",) + CHANNELS + _FLOW_COLUMNS}
     n = col["t_s"].size
+    first = int(columns.get("first_row", 0))
+    where = (lambda i: f"row {first + i}") if "first_row" in columns else (lambda i: f"sample {i}")  # noqa: E731
     for name, values in col.items():
         if values.size != n:
             raise ValueError(f"{source}: {name}: {values.size} values, t_s has {n}")
-        if not np.all(np.isfinite(values)):
-            raise ValueError(f"{source}: {name}: non-finite value")
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            raise ValueError(f"{source}: {where(bad[0])}: {name}: non-finite value {values[bad[0]]}")
     if n < 3:
         raise ValueError(f"{source}: t_s: {n} samples; a fit needs at least 3")
     steps = np.diff(col["t_s"])
+    back = np.flatnonzero(steps <= 0)
+    if back.size:
+        i = back[0] + 1
+        raise ValueError(f"{source}: {where(i)}: t_s: time does not increase ({col['t_s'][i - 1]:.9g} s, "
+                         f"then {col['t_s'][i]:.9g} s)")
     period = float(np.median(steps))
-    if not period > 0 or np.max(np.abs(steps - period)) > 1e-6 * period + 1e-9:
-        raise ValueError(f"{source}: t_s: samples must be evenly spaced in time (steps from {steps.min():.6g} "
-                         f"to {steps.max():.6g} s)")
+    short = np.flatnonzero(steps < (1.0 - JITTER_FRACTION) * period)
+    if short.size:
+        i = short[0] + 1
+        raise ValueError(f"{source}: {where(i)}: t_s: a step of {steps[i - 1]:.6g} s, shorter than the "
+                         f"{100 * JITTER_FRACTION:g} % jitter allowed around the {period:.6g} s period")
     for name in _FLOW_COLUMNS:
-        if np.min(col[name]) < -1e-9:
-            raise ValueError(f"{source}: {name}: negative pump flow {np.min(col[name])} L/s")
+        low = np.flatnonzero(col[name] < -1e-9)
+        if low.size:
+            raise ValueError(f"{source}: {where(low[0])}: {name}: negative pump flow {col[name][low[0]]} L/s")
     states = np.stack([col[c] for c in CHANNELS], axis=1)
     states[:, 3:6] = np.radians(states[:, 3:6])
     states[:, 9:12] = np.radians(states[:, 9:12])
     flows = np.stack([col[c] for c in _FLOW_COLUMNS], axis=1) * 1e-3
-    return LogData(states=states, flows=flows, period=period, source=source)
+    current = None if "current_mps" not in columns else np.asarray(columns["current_mps"], np.float64).reshape(3)
+    return LogData(states=states, flows=flows, period=period, source=source, steps=steps, current=current)
+
+
+def gaps(log: LogData) -> np.ndarray:
+    """Indices k of the ticks k -> k+1 longer than the jitter allows (no fit window spans them)."""
+    return np.flatnonzero(log.tick_durations() > (1.0 + JITTER_FRACTION) * log.period)
 
 
 def noise_levels(states) -> np.ndarray:
@@ -179,15 +214,19 @@ def _substeps(period, dt):
     return n, period / n
 
 
-def commanded_flows(flows, vehicle: Vehicle, period, dt=0.05):
+def commanded_flows(flows, vehicle: Vehicle, period, dt=0.05, durations=None):
     """(N-1, 7) commanded flows [m^3/s] that take each logged delivered flow to the next one.
 
     The pump lag is linear with the command held over a tick, so one tick of
     ``n`` RK4 steps of ``h`` maps Q[k] to Q[k+1] = a Q[k] + (1 - a) Qc[k] with
     a = R(-h/tau)^n, R RK4's amplification factor; solved for Qc[k].  Replaying
     Qc through the same integrator reproduces the logged flows exactly.
+    ``durations`` (N-1,) [s] are the ticks' logged lengths (default all
+    ``period``); ``n`` comes from ``period``, ``h`` from each tick's length.
     """
     n, h = _substeps(period, dt)
+    if durations is not None:
+        h = np.asarray(durations, np.float64)[:, None] / n
     z = -h / float(vehicle.pumps.time_constant)
     a = (1.0 + z + z * z / 2.0 + z**3 / 6.0 + z**4 / 24.0) ** n
     q = np.asarray(flows, np.float64)
@@ -238,27 +277,30 @@ def _window_residual(theta, delta, vehicle, free, obs, flow0, command, scale, cu
 
     ``theta`` (10,) log-magnitudes (used where ``free``, the vehicle's values
     elsewhere), ``delta`` (12,) the start state's offset from the logged
-    sample in units of ``scale``, the per-channel noise level.
+    sample in units of ``scale``, the per-channel noise level; ``h`` (W-1,)
+    each tick's RK4 step (its logged length / ``n``), ``current`` (3,) the
+    window's water current.
     """
     mags = jnp.where(free, jnp.exp(theta), _parameter_values(vehicle))
     consts = plant_constants(_with_parameters(vehicle, mags))
     x0 = obs[0] + scale * delta
 
-    def tick(state, flow_command):
+    def tick(state, xs):
+        flow_command, hk = xs
         inputs = PlantInput(flow_command=flow_command, current=current)
         # plant_substeps' RK4 with its stages rolled: the same numbers, half the compile time under jacfwd
-        substep = lambda x, _: (rk4_step_rolled(lambda y: derivatives(consts, y, inputs), x, h), None)  # noqa: E731
+        substep = lambda x, _: (rk4_step_rolled(lambda y: derivatives(consts, y, inputs), x, hk), None)  # noqa: E731
         state, _ = jax.lax.scan(substep, state, None, length=n)
         return state, jnp.concatenate([state.eta, state.nu])
 
-    _, pred = jax.lax.scan(tick, PlantState(eta=x0[:6], nu=x0[6:], flows=flow0), command)
+    _, pred = jax.lax.scan(tick, PlantState(eta=x0[:6], nu=x0[6:], flows=flow0), (command, h))
     err = jnp.concatenate([x0[None], pred]) - obs
     err = jnp.concatenate([err[:, :3], wrap_angle(err[:, _ANGLES]), err[:, 6:]], axis=1)
     return (err / scale).ravel()
 
 
 @eqx.filter_jit
-def _chunk_normal_equations(theta, delta, vehicle, free, chunk, current, h, n):
+def _chunk_normal_equations(theta, delta, vehicle, free, chunk, n):
     """Residual and Gauss-Newton blocks of one chunk of windows (a fixed number, so one compile serves all).
 
     Each window depends on theta and on its own 12 start offsets only, so its
@@ -267,24 +309,24 @@ def _chunk_normal_equations(theta, delta, vehicle, free, chunk, current, h, n):
     J_t^T J_t (10, 10), J_t^T J_d (w, 10, 12), J_d^T J_d (w, 12, 12),
     J_t^T r (10,), J_d^T r (w, 12).  ``weight`` is 1 for a real window, 0 for padding.
     """
-    obs, flow0, command, scale, weight = chunk
+    obs, flow0, command, scale, weight, h, current = chunk
 
-    def one(d, o, q0, c, s, wt):
-        f = lambda th, dl: wt * _window_residual(th, dl, vehicle, free, o, q0, c, s, current, h, n)  # noqa: E731
+    def one(d, o, q0, c, s, wt, hw, cw):
+        f = lambda th, dl: wt * _window_residual(th, dl, vehicle, free, o, q0, c, s, cw, hw, n)  # noqa: E731
         return f(theta, d), jax.jacfwd(f, argnums=(0, 1))(theta, d)
 
-    r, (jt, jd) = jax.vmap(one)(delta, obs, flow0, command, scale, weight)
+    r, (jt, jd) = jax.vmap(one)(delta, obs, flow0, command, scale, weight, h, current)
     jt = jt * free  # a held parameter gets a zero column
     return (r, jnp.einsum("wri,wrj->ij", jt, jt), jnp.einsum("wri,wrj->wij", jt, jd),
             jnp.einsum("wri,wrj->wij", jd, jd), jnp.einsum("wri,wr->i", jt, r), jnp.einsum("wri,wr->wi", jd, r))
 
 
-def _normal_equations(x, vehicle, free, data, current, h, n):
+def _normal_equations(x, vehicle, free, data, n):
     """``(r, blocks)`` over all windows, chunk by chunk; blocks as :func:`_chunk_normal_equations`, summed."""
     windows = data[0].shape[0]
     theta, delta = x[:10], np.asarray(x[10:]).reshape(windows, 12)
     parts = [_chunk_normal_equations(theta, jnp.asarray(delta[a:a + _CHUNK]), vehicle, free,
-                                     tuple(d[a:a + _CHUNK] for d in data), current, h, n)
+                                     tuple(d[a:a + _CHUNK] for d in data), n)
              for a in range(0, windows, _CHUNK)]
     r, att, atd, add, gt, gd = (np.concatenate([np.asarray(p[i]) for p in parts]) if i not in (1, 4)
                                 else sum(np.asarray(p[i]) for p in parts) for i in range(6))
@@ -317,7 +359,7 @@ def _theta_information(blocks, real):
 
 
 def fit_coefficients(logs, vehicle: Vehicle, *, names=tuple(TABLE_II_NAMES), geometry=False,
-                     current=(0.0, 0.0, 0.0), window_s=10.0, dt=0.05, noise=None, prior_factor=10.0,
+                     current=None, window_s=10.0, dt=0.05, noise=None, prior_factor=10.0,
                      iterations=30, rtol=1e-8, sources=None):
     """Fit Table II coefficients (and, with ``geometry``, A_1, A_7, L_J) to logged trajectories.
 
@@ -349,8 +391,11 @@ def fit_coefficients(logs, vehicle: Vehicle, *, names=tuple(TABLE_II_NAMES), geo
     near its start instead of letting it wander off in an almost flat
     direction.  Such coefficients are listed in ``info["undetermined"]``.
 
-    The water current is not identified: ``current`` (3,) [m/s], earth frame,
-    is taken as known and constant (default zero, still water).
+    The water current is not identified: it is taken as known and constant per
+    log, earth frame [m/s].  ``current=None`` (default) uses each log's
+    recorded current (its ``# current_mps`` line) and still water for a log
+    that records none; a given ``current`` (3,) is used for the logs that
+    record none and must agree with those that do (a contradiction is an error).
 
     Returns ``(values, info)``.  ``values`` is JSON-ready and keyed as a
     scenario's [vehicle] section takes it: all seven Table II names (fitted or
@@ -384,16 +429,16 @@ def fit_coefficients(logs, vehicle: Vehicle, *, names=tuple(TABLE_II_NAMES), geo
         if k in keys and not (np.isfinite(v) and v > 0):
             raise ValueError(f"{k}: start value {v} must be finite and nonzero (the fit works in log-magnitude)")
 
-    data, noise_info, steps = _windows(logs, vehicle, window_s, dt, noise)
-    n, h = _substeps(logs[0].period, dt)
-    current = jnp.asarray(current, jnp.float64).reshape(3)
-    windows = int(np.sum(data[-1]))
+    currents = [_log_current(lg, current) for lg in logs]
+    data, noise_info, steps = _windows(logs, vehicle, window_s, dt, noise, currents)
+    n, _ = _substeps(logs[0].period, dt)
+    windows = int(np.sum(data[4]))
     theta0 = np.where(free, np.log(np.where(free, start, 1.0)), 0.0)
     prior = free / np.log(prior_factor)  # 1 / prior standard deviation of each log-magnitude (0: held)
     recent = []
 
     def linearise(x):
-        r, (att, atd, add, gt, gd) = _normal_equations(x, vehicle, jnp.asarray(free), data, current, h, n)
+        r, (att, atd, add, gt, gd) = _normal_equations(x, vehicle, jnp.asarray(free), data, n)
         r_prior = prior * (x[:10] - theta0)
         out = (np.concatenate([r, r_prior]), (att + np.diag(prior**2), atd, add, gt + prior * r_prior, gd))
         recent[:] = recent[-1:] + [(x, out)]
@@ -407,7 +452,7 @@ def fit_coefficients(logs, vehicle: Vehicle, *, names=tuple(TABLE_II_NAMES), geo
     sel = np.flatnonzero(free)
     rows = windows * steps * 12
     scale2 = float(r @ r) / max(rows - len(sel) - 12 * windows, 1)
-    cov = np.linalg.inv(_theta_information(blocks, np.asarray(data[-1]) > 0)[np.ix_(sel, sel)]) * scale2
+    cov = np.linalg.inv(_theta_information(blocks, np.asarray(data[4]) > 0)[np.ix_(sel, sel)]) * scale2
     std = np.sqrt(np.diag(cov))
     corr = cov / np.outer(std, std)
 
@@ -425,43 +470,73 @@ def fit_coefficients(logs, vehicle: Vehicle, *, names=tuple(TABLE_II_NAMES), geo
         "rms_scaled_residual": float(np.sqrt(float(r @ r) / rows)),
         "windows": windows, "window_s": steps * logs[0].period, "samples": windows * steps,
         "noise": [dict(zip(CHANNELS, _file_units(s))) for s in noise_info],
-        "current_mps": [float(c) for c in np.asarray(current)],
+        "current_mps": [[float(c) for c in cur] for cur in currents],
+        "gaps": {lg.source: [int(k) for k in gaps(lg)] for lg in logs if gaps(lg).size},
     }
     return values, info
 
 
-def _windows(logs, vehicle, window_s, dt, noise):
-    """Stacked window data (obs, flow0, command, scale, weight), padded to a multiple of the bucket."""
+def _log_current(log: LogData, given):
+    """The current a log is fitted with: its own record, else ``given``, else still water."""
+    if given is not None:
+        given = np.asarray(given, np.float64).reshape(3)
+        if not np.all(np.isfinite(given)):
+            raise ValueError(f"current: must be finite, got {given.tolist()}")
+    if log.current is None:
+        return np.zeros(3) if given is None else given
+    if given is not None and not np.allclose(given, log.current, rtol=0.0, atol=1e-9):
+        raise ValueError(f"{log.source}: current_mps: the log records {log.current.tolist()} m/s, "
+                         f"the fit was given {given.tolist()} m/s; drop the option or fix the log")
+    return np.asarray(log.current, np.float64)
+
+
+def _windows(logs, vehicle, window_s, dt, noise, currents):
+    """Stacked window data (obs, flow0, command, scale, weight, h, current), padded to a multiple of the bucket.
+
+    Windows are cut inside the stretches between gaps (:func:`gaps`), each
+    tick replayed over its logged length.
+    """
     period = logs[0].period
     steps = max(2, int(round(window_s / period)))
-    obs, flow0, command, scale, noise_info = [], [], [], [], []
-    for lg in logs:
-        if abs(lg.period - period) > 1e-6 * period:
+    n, h_nominal = _substeps(period, dt)
+    obs, flow0, command, scale, hs, cur, noise_info = [], [], [], [], [], [], []
+    for lg, current in zip(logs, currents):
+        if abs(lg.period - period) > 1e-3 * period:
             raise ValueError(f"{lg.source}: t_s: sample period {lg.period:.6g} s differs from the first log's "
                              f"{period:.6g} s")
-        count = lg.states.shape[0] // steps
-        if count == 0:
-            raise ValueError(f"{lg.source}: t_s: {lg.states.shape[0]} samples, shorter than one window of "
-                             f"{steps} samples ({window_s} s)")
         s = noise_levels(lg.states) if noise is None else np.broadcast_to(np.asarray(noise, np.float64), (12,))
         if not (np.all(np.isfinite(s)) and np.all(s > 0)):
             raise ValueError(f"noise: expected 12 finite levels > 0, got {s}")
         noise_info.append(s)
-        cmd = commanded_flows(lg.flows, vehicle, period, dt)
-        for j in range(count):
-            a = j * steps
-            obs.append(lg.states[a:a + steps])
-            flow0.append(lg.flows[a])
-            command.append(cmd[a:a + steps - 1])
-            scale.append(s)
+        durations = lg.tick_durations()
+        cmd = commanded_flows(lg.flows, vehicle, period, dt, durations)
+        bounds = np.concatenate([[0], gaps(lg) + 1, [lg.states.shape[0]]])
+        count = 0
+        for lo, hi in zip(bounds[:-1], bounds[1:]):
+            for a in range(lo, hi - steps + 1, steps):
+                obs.append(lg.states[a:a + steps])
+                flow0.append(lg.flows[a])
+                command.append(cmd[a:a + steps - 1])
+                hs.append(durations[a:a + steps - 1] / n)
+                scale.append(s)
+                cur.append(current)
+                count += 1
+        if count == 0 and len(bounds) == 2:
+            raise ValueError(f"{lg.source}: t_s: {lg.states.shape[0]} samples, shorter than one window of "
+                             f"{steps} samples ({window_s} s)")
+        if count == 0:
+            raise ValueError(f"{lg.source}: t_s: no stretch of {steps} samples ({window_s} s) without a gap; "
+                             f"a log needs at least one whole window")
     weight = [1.0] * len(obs)
     while len(obs) % _CHUNK:
         obs.append(np.zeros_like(obs[0]))
         flow0.append(np.zeros_like(flow0[0]))
         command.append(np.zeros_like(command[0]))
+        hs.append(np.full(steps - 1, h_nominal))
         scale.append(np.ones(12))
+        cur.append(np.zeros(3))
         weight.append(0.0)
-    data = tuple(jnp.asarray(np.stack(a), jnp.float64) for a in (obs, flow0, command, scale, weight))
+    data = tuple(jnp.asarray(np.stack(a), jnp.float64) for a in (obs, flow0, command, scale, weight, hs, cur))
     return data, noise_info, steps
 
 
@@ -469,6 +544,28 @@ def _file_units(sigma):
     s = np.asarray(sigma, np.float64).copy()
     s[3:6], s[9:12] = np.degrees(s[3:6]), np.degrees(s[9:12])
     return [float(x) for x in s]
+
+
+#: Largest RMS scaled residual (1 = the logs' own noise level) of a fit that is offered for use.
+RESIDUAL_LIMIT = 3.0
+
+
+def fit_problems(info) -> list[str]:
+    """Why a :func:`fit_coefficients` result should not be used (empty when it explains the logs).
+
+    The residual is in units of each channel's noise level, so a model that
+    explains the logs leaves an RMS near 1; well above :data:`RESIDUAL_LIMIT`
+    the logged motion has a cause the fit does not have (most often a water
+    current it was not told about, or a vehicle other than the one assumed).
+    """
+    problems = []
+    rms = info["rms_scaled_residual"]
+    if not rms <= RESIDUAL_LIMIT:
+        problems.append(f"RMS scaled residual {rms:.3g} (1 = the logs' noise level, at most {RESIDUAL_LIMIT:g} "
+                        f"accepted); try: the water current the logs were taken in (--current-mps, or logs that "
+                        f"record it), --geometry if the jets may differ, a shorter --window-s, or logs of this "
+                        f"vehicle's mass and inertia")
+    return problems
 
 
 def format_report(values, info) -> str:

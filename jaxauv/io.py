@@ -16,7 +16,7 @@ from importlib import resources
 import numpy as np
 
 from ._atomic import atomic_write  # noqa: F401  (re-exported: io.atomic_write)
-from ._util import as_float
+from ._util import as_float, decimal_period
 from .jets import AXES
 from .pid import Gains
 from .simulate import Scenario, make_scenario
@@ -49,6 +49,18 @@ _SECTIONS: dict[str, dict[str, object]] = {
     "controller": {"logic": "hard", "smoothing": 0.05, "mixer": "desaturate", "actuation": "thrust", "form": "parallel",
                    "anti_windup": True, "derivative_on_measurement": True, "output_limit": 1.0},
 }
+#: Plausibility bounds [file units], inclusive: a value outside is a typo or a unit slip, refused naming its key.
+#: A small in-pipe AUV: 0.1-1000 kg, 0.1-20 m long, in water (900-1100 kg/m^3), a pipe at most
+#: PIPE_LENGTHS vehicle lengths across (wider is open water, where the sonar triangulation means
+#: nothing), currents up to 2 m/s (ten times the vehicle's full surge speed), runs up to a day.
+PLAUSIBLE = {("vehicle", "mass_kg"): (0.1, 1000.0), ("vehicle", "length_m"): (0.1, 20.0),
+             ("vehicle", "frontal_area_m2"): (1e-4, 10.0), ("vehicle", "volume_m3"): (1e-5, 100.0),
+             ("vehicle", "rho_kgpm3"): (900.0, 1100.0), ("vehicle", "buoyancy_ratio"): (0.5, 2.0),
+             ("vehicle", "bg_m"): (0.0, 1.0), ("vehicle", "pump_max_flow_lps"): (1e-4, 10.0),
+             ("vehicle", "pump_time_constant_s"): (1e-3, 60.0),
+             ("environment", "current_mps"): (-2.0, 2.0), ("simulation", "duration_s"): (0.0, 86400.0),
+             ("simulation", "dt_s"): (1e-5, 1.0), ("simulation", "control_period_s"): (1e-4, 10.0)}
+PIPE_LENGTHS = 4.0
 _UNIT_SUFFIXES = ("_mps2", "_kg", "_m", "_m2", "_m3", "_mps", "_dps", "_deg", "_rad", "_s", "_ms", "_min", "_lps",
                   "_kgpm3", "_kgm2", "_mm", "_cm", "_ft", "_kn", "_h", "_lpm", "_m3ps")
 _CHOICES = {"logic": ("hard", "smooth"), "mixer": ("clip", "desaturate"), "actuation": ("thrust", "flow"),
@@ -82,6 +94,16 @@ def _number(path, where, value, *, positive=False, nonnegative=False):
     return value
 
 
+def _plausible(path, section, key, value):
+    """``value`` (a number or a list) checked against :data:`PLAUSIBLE`; returns it."""
+    lo, hi = PLAUSIBLE[(section, key)]
+    for x in (value if isinstance(value, list) else [value]):
+        if not lo <= x <= hi:
+            raise ConfigError(f"{path}: [{section}] {key}: {x:g} is implausible (expected {lo:g} to {hi:g}; "
+                              f"the README's Scenario TOML lists the bounds)")
+    return value
+
+
 def _vector(path, where, value, n):
     if not isinstance(value, list) or len(value) != n:
         raise ConfigError(f"{path}: {where}: expected a list of {n} numbers, got {value!r}")
@@ -96,6 +118,12 @@ def read_toml(path) -> dict:
         raise ConfigError(f"{path}: file not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: malformed TOML: {exc}") from None
+
+
+def _not_empty(path, doc, hint):
+    if not doc:
+        raise ConfigError(f"{path}: no sections; {hint}")
+    return doc
 
 
 def _sections(path, doc: dict, allowed: dict) -> dict:
@@ -116,6 +144,9 @@ def _sections(path, doc: dict, allowed: dict) -> dict:
 
 def vehicle_from_table(path, v: dict) -> Vehicle:
     """A :class:`Vehicle` from a [vehicle] table (already key-checked)."""
+    for (section, key) in PLAUSIBLE:
+        if section == "vehicle" and isinstance(v.get(key), (int, float)) and not isinstance(v[key], bool):
+            _plausible(path, "vehicle", key, _number(path, f"[vehicle] {key}", v[key]))
     name = v["coefficients"]
     if name not in COEFFICIENT_SETS:
         raise ConfigError(f"{path}: [vehicle] coefficients: unknown set {name!r} "
@@ -160,13 +191,21 @@ def _count(path, where, value, minimum=1):
     return value
 
 
-def sensors_from_table(path, t: dict, period: float, pipe_diameter: float, hull_radius: float):
-    """A :class:`~jaxauv.sensors.Sensors` from a [sensors] table, or None when disabled; and the seed."""
+def sensors_from_table(path, t: dict, period: float, pipe_diameter: float, hull_radius: float | None,
+                       given=frozenset()):
+    """A :class:`~jaxauv.sensors.Sensors` from a [sensors] table, or None when disabled; and the seed.
+
+    ``hull_radius`` [m] places the sonars on the hull (None: :func:`~jaxauv.sensors.make_sensors`'
+    nominal 0.05 m).  ``given`` holds the [sensors] keys the file wrote, so an error that a default
+    causes names the key the user gave (the pipe) rather than one they never wrote.
+    """
     from .imu import IMU, paper_imu
     from .sensors import ESTIMATORS, make_sensors
 
     enabled = _bool(path, "[sensors] enabled", t["enabled"])
     seed = _count(path, "[sensors] seed", t["seed"], minimum=0)
+    if seed >= 2**32:
+        raise ConfigError(f"{path}: [sensors] seed: expected an integer below 2**32, got {seed}")
     if not enabled:
         return None, seed
     if t["estimator"] not in ESTIMATORS:
@@ -198,13 +237,18 @@ def sensors_from_table(path, t: dict, period: float, pipe_diameter: float, hull_
               period=period, quantise=base.quantise,
               reset_samples=_count(path, "[sensors] imu_reset_samples", t["imu_reset_samples"]))
     if num("sonar_max_range_m", positive=True) <= pipe_diameter:
-        raise ConfigError(f"{path}: [sensors] sonar_max_range_m: {t['sonar_max_range_m']} m does not reach across "
-                          f"the {pipe_diameter} m pipe")
+        if "sonar_max_range_m" in given:
+            raise ConfigError(f"{path}: [sensors] sonar_max_range_m: {t['sonar_max_range_m']} m does not reach "
+                              f"across the {pipe_diameter:g} m pipe")
+        raise ConfigError(f"{path}: [environment] pipe_diameter_m: {pipe_diameter:g} m is wider than the sonars "
+                          f"reach ({t['sonar_max_range_m']} m, the default [sensors] sonar_max_range_m); "
+                          f"give a longer range or a smaller pipe")
     for k in ("sonar_dropout", "sonar_spike_rate"):
         if not 0.0 <= num(k) <= 1.0:
             raise ConfigError(f"{path}: [sensors] {k}: a probability must be in [0, 1], got {t[k]}")
+    radius = {} if hull_radius is None else {"hull_radius": hull_radius}
     sensors = make_sensors(
-        hull_radius=hull_radius, period=period, range_noise=num("sonar_noise_m", nonnegative=True),
+        **radius, period=period, seed=seed, range_noise=num("sonar_noise_m", nonnegative=True),
         range_lsb=num("sonar_lsb_m", positive=True), dropout=num("sonar_dropout"), spike=num("sonar_spike_rate"),
         sound_speed_ratio=num("sound_speed_ratio", positive=True), mount_offsets=offsets, angle_errors=errors,
         bias_correction=_vector(path, "[sensors] bias_correction_m", t["bias_correction_m"], 2),
@@ -229,9 +273,11 @@ def _scenario_and_seed(path, doc: dict):
     s = _sections(path, {k: v for k, v in doc.items() if k not in TUNING_SECTIONS}, _SECTIONS)
     vehicle = vehicle_from_table(path, s["vehicle"])
     sim = s["simulation"]
-    duration = _number(path, "[simulation] duration_s", sim["duration_s"], positive=True)
-    dt = _number(path, "[simulation] dt_s", sim["dt_s"], positive=True)
-    period = _number(path, "[simulation] control_period_s", sim["control_period_s"], positive=True)
+    timing = {}
+    for key in ("duration_s", "dt_s", "control_period_s"):
+        timing[key] = _plausible(path, "simulation", key,
+                                 _number(path, f"[simulation] {key}", sim[key], positive=True))
+    duration, dt, period = timing["duration_s"], timing["dt_s"], timing["control_period_s"]
     ratio = period / dt
     if ratio < 1 or abs(ratio - round(ratio)) > 1e-6:
         raise ConfigError(f"{path}: [simulation] control_period_s: {period} s is not a whole multiple of "
@@ -256,9 +302,23 @@ def _scenario_and_seed(path, doc: dict):
     if diameter <= 2 * float(vehicle.radius):
         raise ConfigError(f"{path}: [environment] pipe_diameter_m: {diameter} m does not fit the hull "
                           f"(diameter {2 * float(vehicle.radius):.3f} m)")
-    sensors, seed = sensors_from_table(path, s["sensors"], period, diameter, float(vehicle.radius))
+    length = float(vehicle.length)
+    if diameter > PIPE_LENGTHS * length:
+        raise ConfigError(f"{path}: [environment] pipe_diameter_m: {diameter:g} m is implausible for a "
+                          f"{length:g} m vehicle in a pipe (at most {PIPE_LENGTHS:g} vehicle lengths, "
+                          f"{PIPE_LENGTHS * length:g} m)")
+    current = _plausible(path, "environment", "current_mps",
+                         _vector(path, "[environment] current_mps", s["environment"]["current_mps"], 3))
+    # The sonars sit on the hull.  The paper's frontal area 0.007854 m^2 is pi (0.05 m)^2 rounded to four
+    # digits, so sqrt(A_f / pi) would put them at 0.0500000585 m, not on the drawing's 0.05 m ring that
+    # make_sensors() uses: only a file that gives its own frontal area moves them (radius in float64).
+    given = {sec: set(body) for sec, body in doc.items() if isinstance(body, dict)}
+    hull_radius = (math.sqrt(float(s["vehicle"]["frontal_area_m2"]) / math.pi)
+                   if "frontal_area_m2" in given.get("vehicle", ()) else None)
+    sensors, seed = sensors_from_table(path, s["sensors"], period, diameter, hull_radius,
+                                       frozenset(given.get("sensors", ())))
     scenario = make_scenario(
-        setpoint, current=_vector(path, "[environment] current_mps", s["environment"]["current_mps"], 3),
+        setpoint, current=current,
         pipe_diameter=diameter, sensors=sensors,
         eta0=eta0, duration=duration, dt=dt, control_period=period, logic=c["logic"], mixer=c["mixer"],
         actuation=c["actuation"],
@@ -273,15 +333,21 @@ def _scenario_and_seed(path, doc: dict):
 def load_scenario(path) -> tuple[Vehicle, Scenario]:
     """``vehicle, scenario = load_scenario("S.toml")``; raises :class:`ConfigError`.
 
-    A scenario with sensors needs a PRNG key to run: ``[sensors] seed`` is what
-    the CLI uses (:func:`load_scenario_with_seed`).
+    The file's ``[sensors] seed`` travels on ``scenario.sensors.seed``:
+    ``simulate(vehicle, gains, scenario)`` draws its noise from it, as the CLI does.
+    An empty file is refused (it is almost always the wrong file, not a wish for the defaults).
     """
-    return scenario_from_doc(path, read_toml(path))
+    return scenario_from_doc(path, _not_empty(path, read_toml(path), EMPTY_SCENARIO_HINT))
+
+
+#: What an empty scenario file's error suggests.
+EMPTY_SCENARIO_HINT = "to run the built-in scenario, leave out --scenario"
 
 
 def load_scenario_with_seed(path):
-    """``vehicle, scenario, seed``: the scenario and its ``[sensors] seed``."""
-    return _scenario_and_seed(path, read_toml(path))
+    """``vehicle, scenario, seed``: :func:`load_scenario` and the file's ``[sensors] seed`` (also on
+    ``scenario.sensors.seed``); kept for callers written before the seed travelled with the scenario."""
+    return _scenario_and_seed(path, _not_empty(path, read_toml(path), EMPTY_SCENARIO_HINT))
 
 
 def _reject_constant(token):
@@ -316,11 +382,17 @@ def load_gains(path) -> Gains:
     """Gains from a JSON file ``{"surge": {"P":..,"I":..,"D":..,"N":..}, ...}``."""
     try:
         with open(path) as fh:
-            doc = json.load(fh, parse_constant=_reject_constant)
+            text = fh.read()
     except FileNotFoundError:
         raise ConfigError(f"{path}: file not found") from None
+    if not text.strip():
+        raise ConfigError(f"{path}: empty file; to use the recommended gains, leave out --gains")
+    try:
+        doc = json.loads(text, parse_constant=_reject_constant)
     except ValueError as exc:  # JSONDecodeError, or NaN/Infinity literals
         raise ConfigError(f"{path}: malformed JSON or non-finite number: {exc}") from None
+    if doc == {}:
+        raise ConfigError(f"{path}: no axes; to use the recommended gains, leave out --gains")
     return gains_from_dict(path, doc)
 
 
@@ -340,14 +412,39 @@ def _packaged(name) -> Gains:
         return gains_from_dict(f"jaxauv/data/{name}", json.load(fh))
 
 
+def shortest(x, dtype=np.float32) -> str:
+    """The shortest decimal text that reads back to ``x`` in ``dtype`` (the run's float type).
+
+    ``shortest(np.float32(0.1))`` is ``'0.1'``, not ``'0.10000000149'``: a float32
+    run's numbers are written with the digits float32 holds, no more.
+    """
+    return str(np.asarray(x, dtype)[()].item() if np.dtype(dtype) == np.float64 else np.asarray(x, dtype)[()])
+
+
+def json_numbers(obj, dtype=np.float32):
+    """``obj`` with every float replaced by the float whose repr is :func:`shortest` in ``dtype``."""
+    if isinstance(obj, dict):
+        return {k: json_numbers(v, dtype) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_numbers(v, dtype) for v in obj]
+    if isinstance(obj, (float, np.floating)) and math.isfinite(float(obj)):
+        return float(shortest(obj, dtype))
+    return obj
+
+
+def json_text(obj, dtype=np.float32) -> str:
+    """Indented JSON of ``obj``, numbers as :func:`json_numbers`; refuses NaN and infinities."""
+    return json.dumps(json_numbers(obj, dtype), indent=2, allow_nan=False) + "\n"
+
+
 def gains_json(gains: Gains, path="gains") -> str:
-    """The gains file's text; refuses non-finite gains."""
+    """The gains file's text (numbers at the gains' own precision); refuses non-finite gains."""
     d = gains.to_dict()
     for axis, body in d.items():
         for k, val in body.items():
             if not math.isfinite(val):
                 raise ConfigError(f"{path}: {axis}.{k}: refusing to write non-finite gain {val}")
-    return json.dumps(d, indent=2) + "\n"
+    return json_text(d, np.asarray(gains.P).dtype)
 
 
 def save_gains(gains: Gains, path) -> None:
@@ -357,46 +454,106 @@ def save_gains(gains: Gains, path) -> None:
 
 CSV_COLUMNS = (["t_s", "x_m", "y_m", "z_m", "roll_deg", "pitch_deg", "yaw_deg", "u_mps", "v_mps", "w_mps",
                 "p_dps", "q_dps", "r_dps"] + [f"Q{i}_lps" for i in range(1, 8)]
-               + ["surge_sp_mps", "sway_sp_m", "heave_sp_m", "pitch_sp_deg", "yaw_sp_deg"])
+               + ["surge_sp_mps", "sway_sp_m", "heave_sp_m", "pitch_sp_deg", "yaw_sp_deg"]
+               + ["meas_surge_mps", "meas_sway_m", "meas_heave_m", "meas_pitch_deg", "meas_yaw_deg"])
+#: The columns every trajectory.csv has had; later ones (the measurements) are optional when reading.
+REQUIRED_COLUMNS = CSV_COLUMNS[:20]
 
 
 def trajectory_table(traj) -> np.ndarray:
-    """(N, len(CSV_COLUMNS)) array in file units (degrees, L/s)."""
+    """(N, len(CSV_COLUMNS) - 1) array in file units (degrees, L/s), every column but ``t_s``."""
     eta, nu = np.asarray(traj.eta, np.float64), np.asarray(traj.nu, np.float64)
     sp = np.asarray(traj.setpoint, np.float64)
-    cols = [np.asarray(traj.t, np.float64)[:, None], eta[:, :3], np.degrees(eta[:, 3:]), nu[:, :3],
+    meas = np.asarray(traj.measurement, np.float64)
+    cols = [eta[:, :3], np.degrees(eta[:, 3:]), nu[:, :3],
             np.degrees(nu[:, 3:]), np.asarray(traj.pump_flows, np.float64) * 1e3,
-            sp[:, :3], np.degrees(sp[:, 3:])]
+            sp[:, :3], np.degrees(sp[:, 3:]), meas[:, :3], np.degrees(meas[:, 3:])]
     return np.concatenate(cols, axis=1)
 
 
-def trajectory_csv(traj) -> str:
+def tick_times(ticks: int, period, dtype=np.float32) -> list[str]:
+    """``t_s`` of each tick as text: k * Ts in exact decimal arithmetic.
+
+    Ts is the shortest decimal within a few ulps of the run's control period
+    (0.1 for a float32 0.099999994), so row k says ``k * 0.1`` exactly
+    (``0.3``, ``12.7``), never float32's accumulated ``0.0999984``.
+    """
+    import decimal
+
+    ts = decimal.Decimal(decimal_period(period, dtype))
+    return [str(k * ts) for k in range(ticks)]
+
+
+def trajectory_csv(traj, scenario: Scenario | None = None) -> str:
+    """The ``trajectory.csv`` text: header comments (the run's current and sensing), header, one row per tick.
+
+    Numbers are the shortest text that round-trips the run's float type.  With
+    ``scenario`` the header records ``# current_mps = [x, y, z]`` and
+    ``# sensors = true|false`` (whether the ``meas_*`` columns come from the
+    sensor chain or are the true state), which ``jaxauv identify`` reads.
+    """
     table = trajectory_table(traj)
     if not np.all(np.isfinite(table)):
         raise ValueError("trajectory has non-finite values; nothing written")
-    lines = [",".join(CSV_COLUMNS)]
-    lines += [",".join(f"{x:.9g}" for x in row) for row in table]
+    dtype = np.asarray(traj.eta).dtype
+    lines = []
+    if scenario is not None:
+        current = ", ".join(shortest(c, dtype) for c in np.asarray(scenario.current))
+        lines += [f"# current_mps = [{current}]", f"# sensors = {str(scenario.sensors is not None).lower()}"]
+    lines.append(",".join(CSV_COLUMNS))
+    period = np.asarray(traj.t[1] - traj.t[0]) if scenario is None else np.asarray(scenario.control_period)
+    times = tick_times(table.shape[0], period, dtype)
+    text = table.astype(dtype).astype(str)  # numpy's str of a float is its shortest round-trip text
+    lines += [t + "," + ",".join(row) for t, row in zip(times, text)]
     return "\n".join(lines) + "\n"
 
 
 def read_trajectory_csv(path) -> dict[str, np.ndarray]:
-    """Columns of a ``trajectory.csv`` by name (file units); raises :class:`ConfigError`."""
+    """Columns of a ``trajectory.csv`` by name (file units); raises :class:`ConfigError`.
+
+    Leading ``# key = value`` lines are the log's metadata: a ``current_mps``
+    line comes back as the key ``"current_mps"`` (a (3,) array) beside the columns.
+    Errors name the file, the row (line number in the file) and the column.
+    """
+    meta, header, rows, first = {}, None, [], 0
     try:
         with open(path) as fh:
-            header = fh.readline().strip().split(",")
-            data = np.loadtxt(fh, delimiter=",", ndmin=2)
+            lines = fh.read().splitlines()
     except FileNotFoundError:
         raise ConfigError(f"{path}: file not found") from None
-    except ValueError as exc:
-        raise ConfigError(f"{path}: malformed CSV: {exc}") from None
-    missing = [c for c in CSV_COLUMNS[:20] if c not in header]
+    for number, line in enumerate(lines, start=1):
+        if header is None and line.startswith("#"):
+            key, _, value = line[1:].partition("=")
+            meta[key.strip()] = value.strip()
+        elif header is None:
+            header, first = [c.strip() for c in line.split(",")], number + 1
+        elif line.strip():
+            rows.append((number, line.split(",")))
+    if header is None:
+        raise ConfigError(f"{path}: no header row")
+    data = np.empty((len(rows), len(header)))
+    for i, (number, fields) in enumerate(rows):
+        if len(fields) != len(header):
+            raise ConfigError(f"{path}: row {number}: {len(fields)} fields, header has {len(header)}")
+        for j, field in enumerate(fields):
+            try:
+                data[i, j] = float(field)
+            except ValueError:
+                raise ConfigError(f"{path}: row {number}: {header[j]}: not a number: {field!r}") from None
+            if not math.isfinite(data[i, j]):
+                raise ConfigError(f"{path}: row {number}: {header[j]}: non-finite value {field.strip()}")
+    missing = [c for c in REQUIRED_COLUMNS if c not in header]
     if missing:
         raise ConfigError(f"{path}: {missing[0]}: missing column")
-    if data.shape[1] != len(header):
-        raise ConfigError(f"{path}: rows have {data.shape[1]} fields, header has {len(header)}")
-    if not np.all(np.isfinite(data)):
-        raise ConfigError(f"{path}: non-finite value in the data")
-    return {name: data[:, i] for i, name in enumerate(header)}
+    out = {name: data[:, i] for i, name in enumerate(header)}
+    out["first_row"] = first  # file line of the first data row, so later checks can name rows
+    if "current_mps" in meta:
+        try:
+            current = json.loads(meta["current_mps"])
+            out["current_mps"] = np.asarray(_vector(path, "# current_mps", current, 3), np.float64)
+        except (ValueError, ConfigError):
+            raise ConfigError(f"{path}: # current_mps: expected [x, y, z] in m/s, got {meta['current_mps']!r}") from None
+    return out
 
 
 # ---------------------------------------------------------------- tuning files
@@ -454,20 +611,34 @@ def _targets_table(path, where, body, min_clearance_default=0.0):
     return table, clearance
 
 
+def merge_targets(defaults: dict, own: dict, clearance: float):
+    """A case's targets: the file's ``[targets.<axis>]`` with the case's own keys laid over them.
+
+    Per axis and per key: ``[cases.targets.yaw] overshoot_pct`` replaces only the
+    yaw overshoot target; every other axis and key keeps the file-level default.
+    ``clearance`` [m] is the case's wall-clearance target (its own, else the file's).
+    """
+    table = {axis: dict(keys) for axis, keys in defaults.items()}
+    for axis, keys in own.items():
+        table.setdefault(axis, {}).update(keys)
+    return table, clearance
+
+
 def load_tuning(path) -> TuningSpec:
     """A tuning file: a scenario plus ``[targets.<axis>]``, ``[tuning]`` and optional ``[[cases]]``.
 
     Each ``[[cases]]`` entry is one command of the batch: ``name``, any of the
     ``[setpoint]`` keys (the rest default to ``[setpoint]``), optionally
-    ``current_mps`` and its own ``[cases.targets.<axis>]`` (default: the file's
-    ``[targets]``).  Without ``[[cases]]`` the batch has one case, the
+    ``current_mps`` and its own ``[cases.targets.<axis>]``, laid key by key over
+    the file's ``[targets]`` (:func:`merge_targets`).  Without ``[[cases]]`` the batch has one case, the
     scenario's ``[setpoint]``.  Raises :class:`ConfigError`.
     """
     import dataclasses
 
     from .tune import LossConfig, Targets
 
-    doc = read_toml(path)
+    doc = _not_empty(path, read_toml(path), "a tuning file needs at least [tuning] tune = [axes] and "
+                     "[targets.<axis>] (see the README's Tuning TOML)")
     vehicle, scenario, seed = _scenario_and_seed(path, doc)
     t = doc.get("tuning", {})
     if not isinstance(t, dict):
@@ -497,8 +668,9 @@ def load_tuning(path) -> TuningSpec:
         setpoint = vals[:3] + [math.radians(v) for v in vals[3:]]
         current = (np.asarray(scenario.current) if "current_mps" not in c
                    else _vector(path, f"[{where}] current_mps", c["current_mps"], 3))
-        table, clr = ((default_targets, clearance) if "targets" not in c
-                      else _targets_table(path, f"{where}.targets", c["targets"], clearance))
+        table, clr = merge_targets(default_targets,
+                                   *(_targets_table(path, f"{where}.targets", c["targets"], clearance)
+                                     if "targets" in c else ({}, clearance)))
         if not table:
             raise ConfigError(f"{path}: [{where}] targets: no targets for this case (give [targets.<axis>])")
         scen = dataclasses.replace(scenario, setpoint=as_float(setpoint, dtype), current=as_float(current, dtype))

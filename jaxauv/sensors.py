@@ -78,6 +78,10 @@ class Sensors(eqx.Module):
     """(2,) constant (sway, heave) bias subtracted from the triangulation (Table IX calibration) [m]."""
     surge_noise: jax.Array
     """White noise std of the surge-speed reading [m/s]."""
+    seed: jax.Array
+    """() uint32 PRNG seed of the noise (``[sensors] seed``): a run without an explicit key draws from
+    ``jax.random.key(seed)``.  An array leaf, not a static field, so a new seed does not retrace and a
+    batch can stack one seed per run."""
     sonar_every: int = eqx.field(static=True, default=1)
     """Sonar update period in control ticks."""
     estimator: str = eqx.field(static=True, default="kalman")
@@ -96,18 +100,23 @@ class Sensors(eqx.Module):
         check_field("sensors.sound_speed_ratio", self.sound_speed_ratio, unit="-", positive=True)
         check_field("sensors.bias_correction", self.bias_correction, unit="m")
         check_field("sensors.surge_noise", self.surge_noise, unit="m/s", nonnegative=True)
+        if not jnp.issubdtype(jnp.result_type(self.seed), jnp.integer):
+            raise ValueError(f"sensors.seed must be an integer array, got {jnp.result_type(self.seed)}")
 
 
 def make_sensors(*, hull_radius=0.05, period=0.1, range_noise=0.002, range_lsb=0.001,
                  dropout=0.01, spike=0.005, sound_speed_ratio=1.0, mount_offsets=None, angle_errors=None,
                  bias_correction=(0.0, 0.0), surge_noise=0.002, imu: IMU | None = None, sonar_every=1,
                  estimator="kalman", sliding_window_s=15.0, kalman_accel_noise=0.02,
-                 max_range=2.0, attitude_filter=True) -> Sensors:
+                 max_range=2.0, attitude_filter=True, seed=0) -> Sensors:
     """The paper's sensor set with assumed noise levels (docs/model.md lists them and why).
 
     ``mount_offsets`` (B, 3) [m] and ``angle_errors`` (B,) [rad] perturb the
     true sonar mounting away from the nominal one the triangulation assumes.
+    ``seed`` (an integer in [0, 2**32)) is the noise seed a run uses when it is given no key.
     """
+    if isinstance(seed, (bool, float)) or not 0 <= int(seed) < 2**32:
+        raise ValueError(f"sensors.seed must be an integer in [0, 2**32), got {seed!r}")
     nominal = paper_sonars(hull_radius, max_range=max_range)
     mounts = nominal.mounts if mount_offsets is None else nominal.mounts + as_float(mount_offsets)
     errors = nominal.angle_errors if angle_errors is None else as_float(angle_errors)
@@ -131,7 +140,7 @@ def make_sensors(*, hull_radius=0.05, period=0.1, range_noise=0.002, range_lsb=0
         range_noise=as_float(range_noise), range_lsb=as_float(range_lsb), dropout=as_float(dropout),
         spike=as_float(spike), sound_speed_ratio=as_float(sound_speed_ratio),
         bias_correction=as_float(bias_correction), surge_noise=as_float(surge_noise),
-        sonar_every=sonar_every, estimator=estimator,
+        seed=jnp.asarray(int(seed), jnp.uint32), sonar_every=sonar_every, estimator=estimator,
     )
 
 

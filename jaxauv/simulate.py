@@ -154,6 +154,10 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
     scenarios (several times faster batched, slower alone; same numbers, see
     :mod:`jaxauv.plant`).  :func:`simulate_batch` sets it.
 
+    ``key`` seeds the sensor noise; without it a scenario with sensors uses
+    ``jax.random.key(scenario.sensors.seed)`` (:func:`run_key`), so a file's
+    ``[sensors] seed`` gives the same run through the API as through the CLI.
+
     ``gradient_window`` (ticks) truncates backpropagation through time: the
     loop state is passed through ``stop_gradient`` every that many ticks, so a
     gradient sees the sensitivity of each window to its own parameters but not
@@ -162,7 +166,7 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
     _TRACES["rollout"] += 1
     sensors = scenario.sensors
     if sensors is not None and key is None:
-        raise ValueError("a scenario with sensors needs an explicit PRNG key: simulate(..., key=jax.random.key(seed))")
+        key = run_key(scenario)  # the scenario's own seed; an explicit key wins
     params = controller_for(vehicle, gains, scenario)
     consts = plant_constants(vehicle)  # hoisted out of the time loop
     dtype = vehicle.mass.dtype
@@ -214,6 +218,18 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
 _rollout_jit = eqx.filter_jit(rollout)
 
 
+def run_key(scenario: Scenario, index=None):
+    """The PRNG key a run draws its sensor noise from when it is given none.
+
+    ``jax.random.key(seed)`` with the scenario's ``sensors.seed``; for run
+    ``index`` of a batch, ``jax.random.fold_in(jax.random.key(seed), index)``,
+    so the runs of one batch see different noise even when they share a seed.
+    Works on traced seeds and indices (no retrace per seed).
+    """
+    key = jax.random.key(scenario.sensors.seed)
+    return key if index is None else jax.random.fold_in(key, index)
+
+
 def simulate(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None) -> Trajectory:
     """Run the closed loop (jitted; traces once per shapes and static options).
 
@@ -224,6 +240,8 @@ def simulate(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None) ->
     period = concrete_or_none(scenario.control_period)
     if period is not None:
         check_filter(gains, float(period))
+    if key is None and scenario.sensors is not None:
+        key = run_key(scenario)  # made outside the compiled rollout: keyed and unkeyed calls share one compile
     return _rollout_jit(vehicle, gains, scenario, key=key)
 
 
@@ -234,6 +252,14 @@ def _batch_jit(vehicle, gains, scenario, keys, in_axes):
     return jax.vmap(one, in_axes=in_axes)(vehicle, gains, scenario, keys)
 
 
+def _batch_size(args, in_axes):
+    sizes = {int(leaf.shape[0]) for arg, ax in zip(args, in_axes) if ax is not None
+             for leaf in jax.tree.leaves(arg) if hasattr(leaf, "shape") and leaf.ndim > 0}
+    if len(sizes) != 1:
+        raise ValueError(f"simulate_batch: the batched arguments need one common leading size, got {sorted(sizes)}")
+    return sizes.pop()
+
+
 def simulate_batch(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, keys=None,
                    in_axes=(0, 0, 0)) -> Trajectory:
     """Many closed loops in one jitted ``vmap`` (the batched layout of the plant).
@@ -241,15 +267,20 @@ def simulate_batch(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, keys=N
     ``in_axes`` is ``jax.vmap``'s, one entry per argument: 0 where that argument
     is a stacked batch (leading axis on every leaf), None where it is shared,
     e.g. ``simulate_batch(vehicles, gains, scenario, in_axes=(0, None, None))``.
-    ``keys`` (batch,) PRNG keys, one per run, are needed when the scenario has
-    sensors; they are batched too, so the runs see different noise.  Returns a
+    ``keys`` (batch,) PRNG keys, one per run, seed the sensor noise; without
+    them run ``i`` draws from ``jax.random.fold_in(jax.random.key(seed), i)``
+    with its scenario's ``sensors.seed`` (:func:`run_key`), so the runs see
+    different noise and the same call gives the same batch.  Returns a
     :class:`Trajectory` with a leading batch axis.
     """
     period = concrete_or_none(scenario.control_period)
     if period is not None:
         check_filter(gains, float(np.max(period)))
     if keys is None:
-        if scenario.sensors is not None:
-            raise ValueError("a scenario with sensors needs keys: simulate_batch(..., keys=jax.random.split(key, n))")
-        return _batch_jit(vehicle, gains, scenario, None, tuple(in_axes) + (None,))
+        if scenario.sensors is None:
+            return _batch_jit(vehicle, gains, scenario, None, tuple(in_axes) + (None,))
+        index = jnp.arange(_batch_size((vehicle, gains, scenario), in_axes), dtype=jnp.uint32)
+        # the keys are made here, not inside the compiled batch, so both ways of calling share one compile
+        keys = jax.vmap(lambda seed, i: jax.random.fold_in(jax.random.key(seed), i),
+                        in_axes=(in_axes[2], 0))(scenario.sensors.seed, index)
     return _batch_jit(vehicle, gains, scenario, keys, tuple(in_axes) + (0,))

@@ -174,9 +174,9 @@ def test_bad_logs_name_the_column():
     cols["t_s"] = t
     with pytest.raises(ValueError, match="run.csv: Q3_lps: missing column"):
         identify.log_data({k: v for k, v in cols.items() if k != "Q3_lps"}, source="run.csv")
-    with pytest.raises(ValueError, match="run.csv: t_s: samples must be evenly spaced"):
+    with pytest.raises(ValueError, match="run.csv: sample 1: t_s: a step of 0.0794328 s, shorter than the 25 %"):
         identify.log_data({**cols, "t_s": t ** 1.1}, source="run.csv")
-    with pytest.raises(ValueError, match="run.csv: Q1_lps: negative pump flow"):
+    with pytest.raises(ValueError, match="run.csv: sample 0: Q1_lps: negative pump flow"):
         identify.log_data({**cols, "Q1_lps": -np.ones(50)}, source="run.csv")
     with pytest.raises(ValueError, match="X_uv: not a Table II coefficient"):
         identify.fit_coefficients([cols], jaxauv.paper_vehicle(), names=("X_uv",))
@@ -209,8 +209,8 @@ def _cli_error(tmp_path, capsys, argv):
 
 @pytest.mark.parametrize("content,fragment", [
     (None, "file not found"),
-    ("t_s,x_m\n0.0,abc\n", "malformed CSV"),
-    (",".join(c for c in io.CSV_COLUMNS if c != "Q7_lps") + "\n" + ",".join(["0"] * 24) + "\n",
+    ("t_s,x_m\n0.0,abc\n", "row 2: x_m: not a number: 'abc'"),
+    (",".join(c for c in io.CSV_COLUMNS if c != "Q7_lps") + "\n" + ",".join(["0"] * (len(io.CSV_COLUMNS) - 1)) + "\n",
      "Q7_lps: missing column"),
 ])
 def test_cli_identify_bad_log_exits_2(tmp_path, capsys, content, fragment):
@@ -227,8 +227,10 @@ def test_cli_identify_short_log_and_bad_options_exit_2(tmp_path, capsys, logs):
     short.write_text("\n".join(open(logs[0]).read().splitlines()[:31]) + "\n")  # 3 s, shorter than a window
     code, err = _cli_error(tmp_path, capsys, ["--log", str(short)])
     assert code == 2 and f"{short}: t_s: 30 samples, shorter than one window" in err and err.count("\n") == 1
-    code, err = _cli_error(tmp_path, capsys, ["--log", logs[0], "--coefficients", "ref99"])
-    assert code == 2 and "--coefficients: unknown set 'ref99'" in err
+    with pytest.raises(SystemExit) as exc:  # argparse's choices: the option and every set it takes
+        cli.main(["identify", "--log", logs[0], "--coefficients", "ref99", "--out", str(tmp_path / "c.json")])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "--coefficients: invalid choice: 'ref99'" in err and "ref16" in err
 
 
 def test_cli_identify_non_finite_result_exits_3(tmp_path, capsys, logs, monkeypatch):

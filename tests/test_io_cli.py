@@ -110,17 +110,20 @@ def test_simulate_writes_csv_metrics_and_figures(tmp_path, capsys):
     gains = write(tmp_path, "g.json", json.dumps(GAINS))
     out = tmp_path / "run"
     assert cli.main(["simulate", "--scenario", scen, "--gains", gains, "--out", str(out)]) == 0
-    header = (out / "trajectory.csv").read_text().splitlines()[0].split(",")
+    lines = (out / "trajectory.csv").read_text().splitlines()
+    assert lines[:2] == ["# current_mps = [-0.05, 0.0, 0.0]", "# sensors = true"]  # what the log was taken in
+    header = lines[2].split(",")
     assert header == CSV_COLUMNS and header[:13] == ["t_s", "x_m", "y_m", "z_m", "roll_deg", "pitch_deg",
                                                       "yaw_deg", "u_mps", "v_mps", "w_mps", "p_dps", "q_dps", "r_dps"]
-    data = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
+    data = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=3)
     assert data.shape == (30, len(CSV_COLUMNS))
-    np.testing.assert_allclose(data[-1, -2:], [10.0, 5.0])  # setpoints in degrees
+    np.testing.assert_allclose(data[-1, 23:25], [10.0, 5.0])  # setpoints in degrees
     assert np.all((data[:, 13:20] >= 0) & (data[:, 13:20] <= 0.03 + 1e-9))  # L/s
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["surge"] is None  # no step on surge
-    assert set(metrics["pitch"]) == {"rise_time_s", "settling_time_s", "overshoot_pct", "peak", "peak_time_s",
-                                     "steady_state_error"}
+    assert set(metrics["pitch"]) == {"rise_time_s", "settling_time_s", "overshoot_pct", "peak_deg", "peak_time_s",
+                                     "steady_state_error_deg"}
+    assert set(metrics["sway"]) >= {"peak_m", "steady_state_error_m"}
     for name in ("states.png", "flows.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -43,25 +43,37 @@ def test_sensor_noise_follows_the_key(table4_runs):
     assert float(jnp.max(jnp.abs(tr.measurement[0] - tr.measurement[1]))) > 1e-4
 
 
-def test_sensors_need_an_explicit_key(vehicle32):
-    sc = jaxauv.make_scenario(SET1, duration=1.0, pipe_diameter=0.8, sensors=make_sensors())
-    with pytest.raises(ValueError, match="explicit PRNG key"):
-        jaxauv.simulate(vehicle32, recommended_gains(), sc)
-    a = jaxauv.simulate(vehicle32, recommended_gains(), sc, key=jax.random.key(3))
+def test_without_a_key_the_run_draws_from_the_scenario_seed(vehicle32):
+    from jaxauv.simulate import trace_count
+
+    sc = jaxauv.make_scenario(SET1, duration=1.0, pipe_diameter=0.8, sensors=make_sensors(seed=3))
+    a = jaxauv.simulate(vehicle32, recommended_gains(), sc)  # the seed travels with the scenario
     b = jaxauv.simulate(vehicle32, recommended_gains(), sc, key=jax.random.key(3))
     np.testing.assert_array_equal(np.asarray(a.measurement), np.asarray(b.measurement))
+    traces = trace_count()
+    other = eqx.tree_at(lambda s: s.sensors.seed, sc, jnp.asarray(4, jnp.uint32))
+    c = jaxauv.simulate(vehicle32, recommended_gains(), other)
+    assert trace_count() == traces  # a seed is a leaf's value: no retrace
+    assert float(jnp.max(jnp.abs(a.measurement - c.measurement))) > 1e-5
+    d = jaxauv.simulate(vehicle32, recommended_gains(), other, key=jax.random.key(3))  # an explicit key wins
+    np.testing.assert_array_equal(np.asarray(a.measurement), np.asarray(d.measurement))
+    with pytest.raises(ValueError, match="sensors.seed"):
+        make_sensors(seed=-1)
 
 
-def test_simulate_batch_with_sensors_needs_and_uses_keys(vehicle32):
-    sc = jaxauv.make_scenario(SET1, duration=2.0, pipe_diameter=0.8, sensors=make_sensors())
+def test_simulate_batch_derives_one_key_per_run(vehicle32):
+    sc = jaxauv.make_scenario(SET1, duration=2.0, pipe_diameter=0.8, sensors=make_sensors(seed=5))
     g = recommended_gains()
     scs = jax.tree.map(lambda x: jnp.broadcast_to(x, (2,) + x.shape), sc)
-    with pytest.raises(ValueError, match="needs keys"):
-        jaxauv.simulate_batch(vehicle32, g, scs, in_axes=(None, None, 0))
-    tr = jaxauv.simulate_batch(vehicle32, g, scs, keys=jax.random.split(jax.random.key(1), 2),
-                               in_axes=(None, None, 0))
+    tr = jaxauv.simulate_batch(vehicle32, g, scs, in_axes=(None, None, 0))
     assert tr.eta.shape == (2, 20, 6) and np.all(np.isfinite(np.asarray(tr.eta)))
     assert float(jnp.max(jnp.abs(tr.measurement[0] - tr.measurement[1]))) > 0  # different noise per run
+    # run i draws from fold_in(key(seed), i): the documented derivation, checked against one plain run
+    one = jaxauv.simulate(vehicle32, g, sc, key=jax.random.fold_in(jax.random.key(5), 1))
+    np.testing.assert_allclose(np.asarray(tr.measurement[1]), np.asarray(one.measurement), atol=1e-5)
+    keyed = jaxauv.simulate_batch(vehicle32, g, scs, keys=jax.random.split(jax.random.key(1), 2),
+                                  in_axes=(None, None, 0))
+    assert float(jnp.max(jnp.abs(keyed.measurement[1] - tr.measurement[1]))) > 0  # explicit keys win
 
 
 def test_sensors_report_absolute_attitude_from_a_tilted_start(vehicle32):
