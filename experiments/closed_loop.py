@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 import jaxauv
-from jaxauv.evaluate import error_split, run_metrics
+from jaxauv.evaluate import error_split, metric_names, run_metrics
 from jaxauv.io import paper_gains, recommended_gains
 from jaxauv.sensors import make_sensors
 
@@ -103,12 +103,12 @@ def main():
           f"state (n/s = not settled inside the run; paper: ~40 s)")
     for name, per in results.items():
         print(f"\n{name}")
-        print(f"  {'set':5s} {'axis':6s} {'settle_s':>8s} {'OS_%':>7s} {'e_ss':>9s}")
+        print(f"  {'set':5s} {'axis':6s} {'settle_s':>8s} {'OS_%':>7s} {'e_ss':>9s} (m or deg)")
         for sname, m in per.items():
             for axis in ("sway", "heave", "pitch", "yaw"):
                 a = m[axis]
                 print(f"  {sname:5s} {axis:6s} {fmt(a['settling_time_s']):>8s} {fmt(a['overshoot_pct']):>7s} "
-                      f"{fmt(a['steady_state_error'], '{:9.4f}'):>9s}")
+                      f"{fmt(a[metric_names(axis)[-1]], '{:9.4g}'):>9s}")
             s = m["surge"]
             print(f"  {sname:5s} surge  max|u| after 20 s = {s['max_abs_u_after_20s_mps']:.4f} m/s; "
                   f"all four settled by {fmt(m['all_settled_s'])} s; min wall clearance "

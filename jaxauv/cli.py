@@ -222,7 +222,7 @@ def cmd_tune(args):
         summary = {"before": _report_rows(before), "after": _report_rows(result.report), "reached": result.reached,
                    "steps": len(result.history), "free_gains": gmap.names(),
                    "seconds": result.history[-1]["seconds"] if result.history else 0.0}
-        outputs[os.path.join(args.plots, "tuning.json")] = json.dumps(summary, indent=2, allow_nan=False) + "\n"
+        outputs[os.path.join(args.plots, "tuning.json")] = io.json_text(summary)
         os.makedirs(args.plots, exist_ok=True)
     for path, data in outputs.items():
         io.atomic_write(path, data)
