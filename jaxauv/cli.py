@@ -239,15 +239,17 @@ def cmd_openloop(args):
 
 
 def cmd_jets(args):
-    from .jets import ROWS
+    from .jets import TABLE_III_ROWS, derive_switching_table
     from .vehicle import paper_vehicle
 
-    table = np.asarray(paper_vehicle().switching_table, np.float64)
+    v = paper_vehicle()
+    # all 12 rows of Table III in the paper's order, roll (K) rows included: derived, not padded
+    table = derive_switching_table(v.jets, float(v.pumps.max_flow), float(v.rho), rows=TABLE_III_ROWS)
     if args.json:
-        print(json.dumps({row: [round(float(x), 6) for x in table[i]] for i, row in enumerate(ROWS)}))
+        print(json.dumps({row: [round(float(x), 6) for x in table[i]] for i, row in enumerate(TABLE_III_ROWS)}))
         return
     print("row   " + " ".join(f"{'J' + str(i + 1):>6s}" for i in range(7)))
-    for i, row in enumerate(ROWS):
+    for i, row in enumerate(TABLE_III_ROWS):
         print(f"{row:5s} " + " ".join(f"{x:6.3f}" for x in table[i]))
 
 

@@ -28,8 +28,11 @@ from ._util import as_float, check_field, max_smooth, min_smooth, safe_sqrt, sof
 AXES = ("surge", "sway", "heave", "pitch", "yaw")
 #: The wrench component (index into tau = [X, Y, Z, K, M, N]) each controlled axis drives.
 AXIS_WRENCH_INDEX = (0, 1, 2, 4, 5)
-#: Rows of the switching table, in storage order.
+#: Rows of the switching table, in storage order (the controlled axes only).
 ROWS = ("+X", "-X", "+Y", "-Y", "+Z", "-Z", "+M", "-M", "+N", "-N")
+#: Rows of the paper's Table III, in its order: the stored rows plus roll (+K, -K), which is not
+#: controlled; no jet of the paper's layout makes a roll moment, so those rows come out zero.
+TABLE_III_ROWS = ("+X", "-X", "+Y", "-Y", "+Z", "-Z", "+K", "-K", "+M", "-M", "+N", "-N")
 
 _S = 1.0 / np.sqrt(2.0)
 #: Paper jet directions (unit vectors, body frame), Eqs. (1)-(5).
@@ -91,14 +94,15 @@ def thrust(jets: Jets, flows, rho):
     return rho * flows**2 / jets.area
 
 
-def derive_switching_table(jets: Jets, max_flow: float, rho: float, *, tol=1e-9) -> np.ndarray:
-    """Derive the (10, 7) switching table (rows :data:`ROWS`) from the geometry.
+def derive_switching_table(jets: Jets, max_flow: float, rho: float, *, tol=1e-9, rows=ROWS) -> np.ndarray:
+    """Derive the switching table (one row per entry of ``rows``, default :data:`ROWS`) from the geometry.
 
     Runs on concrete values, once, when a vehicle is built.  For each signed axis
     it maximises that wrench component subject to every other component being
     zero and every normalised thrust ``t_i = T_i / T_max,i`` in [0, 1]; then it
     minimises ``sum(t)`` at that optimum (least pump effort).  Flow ratios are
     ``sqrt(t_i)``.  A direction no jet can push (-X, say) gives a zero row.
+    ``rows=TABLE_III_ROWS`` gives the paper's full 12-row Table III (roll rows included).
     """
     from scipy.optimize import linprog
 
@@ -106,9 +110,9 @@ def derive_switching_table(jets: Jets, max_flow: float, rho: float, *, tol=1e-9)
     tmax = rho * max_flow**2 / np.asarray(jets.area, dtype=np.float64)
     Bn = B * tmax[None, :]  # wrench per unit normalised thrust
     Bn = Bn / np.max(np.abs(Bn))  # scale-free LP, tolerances mean the same for any size
-    targets = {"X": 0, "Y": 1, "Z": 2, "M": 4, "N": 5}
-    table = np.zeros((len(ROWS), 7))
-    for k, row in enumerate(ROWS):
+    targets = {"X": 0, "Y": 1, "Z": 2, "K": 3, "M": 4, "N": 5}
+    table = np.zeros((len(rows), 7))
+    for k, row in enumerate(rows):
         sign = 1.0 if row[0] == "+" else -1.0
         axis = targets[row[1]]
         others = [i for i in range(6) if i != axis]

@@ -1,26 +1,32 @@
 """Jet geometry, the derived switching table (Table III) and the logic/mixer."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxauv
-from jaxauv.jets import ROWS, allocation_matrix, axis_flows_squared, derive_switching_table, mix, thrust
+from jaxauv.jets import ROWS, TABLE_III_ROWS, allocation_matrix, axis_flows_squared, derive_switching_table, mix, thrust
 
-# Paper Table III, rows +X -X +Y -Y +Z -Z +M -M +N -N (the K rows are all zero and not stored).
-TABLE_III = np.array([
-    [0, 0, 0, 0, 0, 0, 1],
-    [0, 0, 0, 0, 0, 0, 0],
-    [0.841, 0, 1, 0.841, 0, 1, 0],
-    [0.841, 1, 0, 0.841, 1, 0, 0],
-    [1, 0, 0, 1, 0, 0, 0],
-    [0, 1, 1, 0, 1, 1, 0],
-    [0, 0.841, 0.841, 1, 0, 0, 0],
-    [1, 0, 0, 0, 0.841, 0.841, 0],
-    [0.841, 0, 1, 0.841, 1, 0, 0],
-    [0.841, 1, 0, 0.841, 0, 1, 0],
-])
+# Paper Table III as printed, all 12 rows in its order (the roll rows +K, -K are all zero).
+PAPER_TABLE_III = {
+    "+X": [0, 0, 0, 0, 0, 0, 1],
+    "-X": [0, 0, 0, 0, 0, 0, 0],
+    "+Y": [0.841, 0, 1, 0.841, 0, 1, 0],
+    "-Y": [0.841, 1, 0, 0.841, 1, 0, 0],
+    "+Z": [1, 0, 0, 1, 0, 0, 0],
+    "-Z": [0, 1, 1, 0, 1, 1, 0],
+    "+K": [0, 0, 0, 0, 0, 0, 0],
+    "-K": [0, 0, 0, 0, 0, 0, 0],
+    "+M": [0, 0.841, 0.841, 1, 0, 0, 0],
+    "-M": [1, 0, 0, 0, 0.841, 0.841, 0],
+    "+N": [0.841, 0, 1, 0.841, 1, 0, 0],
+    "-N": [0.841, 1, 0, 0.841, 0, 1, 0],
+}
+# The stored (controlled-axes) table: Table III without the roll rows.
+TABLE_III = np.array([PAPER_TABLE_III[r] for r in ROWS])
 WRENCH = {"X": 0, "Y": 1, "Z": 2, "M": 4, "N": 5}
 
 
@@ -43,6 +49,36 @@ def test_allocation_matrix_columns_follow_eqs_1_to_5(vehicle64):
     np.testing.assert_allclose(B[:, 6], [1, 0, 0, 0, 0, 0], atol=1e-12)
     # no jet makes a roll moment (Eq. 6 has no jet term)
     np.testing.assert_allclose(B[3], 0.0, atol=1e-15)
+
+
+def test_twelve_row_table_in_the_papers_order(vehicle64):
+    assert TABLE_III_ROWS == tuple(PAPER_TABLE_III)  # the paper's row order
+    full = derive_switching_table(vehicle64.jets, float(vehicle64.pumps.max_flow), float(vehicle64.rho),
+                                  rows=TABLE_III_ROWS)
+    assert full.shape == (12, 7)
+    np.testing.assert_allclose(full, np.array(list(PAPER_TABLE_III.values())), atol=5e-4)
+    # the roll rows come out of the same programme (zero: every line of action crosses the x axis)
+    assert np.all(full[[TABLE_III_ROWS.index("+K"), TABLE_III_ROWS.index("-K")]] == 0.0)
+    # the controlled rows are the stored table, exactly
+    np.testing.assert_array_equal(full[[TABLE_III_ROWS.index(r) for r in ROWS]],
+                                  np.asarray(vehicle64.switching_table))
+
+
+def test_cli_jets_prints_all_twelve_rows(capsys):
+    from jaxauv import cli
+
+    assert cli.main(["jets", "--json"]) == 0
+    table = json.loads(capsys.readouterr().out)
+    assert list(table) == list(PAPER_TABLE_III)  # all 12 keys, in the paper's order
+    for row, values in PAPER_TABLE_III.items():
+        assert table[row] == pytest.approx(values, abs=5e-4), row
+    assert cli.main(["jets"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split() == ["row"] + [f"J{i}" for i in range(1, 8)]
+    assert [ln.split()[0] for ln in lines[1:]] == list(PAPER_TABLE_III)
+    for ln in lines[1:]:
+        row, *values = ln.split()
+        assert [float(x) for x in values] == pytest.approx(PAPER_TABLE_III[row], abs=5e-4), row
 
 
 @pytest.mark.parametrize("row", [r for r in ROWS if r != "-X"])
