@@ -102,30 +102,10 @@ def run():
 
 
 def figure(fix_u, fix_c, pipe, path):
-    import matplotlib
+    from jaxauv import plotting
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 5))
-    th = np.linspace(0, 2 * np.pi, 200)
-    R = float(pipe.radius)
-    for ax, f, title in ((axes[0], fix_u, "uncalibrated"), (axes[1], fix_c, "calibrated (constant bias)")):
-        ax.plot(R * np.cos(th), R * np.sin(th), "k-", lw=1, label="pipe wall")
-        m = f.mean(axis=0)
-        ax.plot(m[0] + 0.05 * np.cos(th), -(m[1]) + 0.05 * np.sin(th), "b-", lw=1, label="hull at mean estimate")
-        ax.plot(f[:, 0], -f[:, 1], ".", ms=1, alpha=0.3, label="estimates")
-        ax.plot(0.0 + 0.05 * np.cos(th), 0.05 * np.sin(th), "g--", lw=0.8, label="true hull")
-        ax.set_aspect("equal")
-        ax.set_xlabel("sway y [m]")
-        ax.set_ylabel("up -z [m]")
-        ax.set_title(title)
-        ax.grid(True, alpha=0.3)
-    axes[0].legend(fontsize=7, loc="lower left")
-    fig.suptitle("sonar dry test, cross-section seen from behind")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    with open(path, "wb") as fh:
+        fh.write(plotting.triangulation_figure(fix_u, fix_c, pipe.radius))
 
 
 def main():

@@ -69,7 +69,8 @@ def cmd_simulate(args):
     csv_text = io.trajectory_csv(traj)
     metrics_text = json.dumps(_metrics(traj), indent=2, allow_nan=False) + "\n"
     title = f"{os.path.basename(path)} ({args.gains or 'recommended'} gains)"
-    states_png = plotting.states_figure(traj, title)
+    states_png = plotting.states_figure(traj, title, pipe_radius=float(scenario.pipe.radius),
+                                        hull_radius=float(vehicle.radius))
     flows_png = plotting.flows_figure(traj, title)
     os.makedirs(args.out, exist_ok=True)
     for name, data in (("trajectory.csv", csv_text), ("metrics.json", metrics_text),
