@@ -1,6 +1,6 @@
 """Identify Table II coefficients (and jet geometry) from synthetic noisy logs; print the recovery errors.
 
-    python experiments/identify_logs.py [--json] [--windows 2,5,10,20] [--duration 40]
+    python experiments/identify_logs.py [--json | --markdown] [--windows 2,5,10,20] [--duration 40]
 
 The logs are closed-loop runs (perfect sensing, recommended gains) of a vehicle whose seven
 Table II coefficients are the `paper` set scaled by 0.75-1.35: three runs, each stepping some
@@ -10,7 +10,8 @@ three), written through ``io.trajectory_csv`` with white noise on every logged s
 fitted value against the truth and the fit's own relative standard error, for several
 multiple-shooting window lengths; with the jet geometry free; with logs that step every axis at
 once; noise-free; and with a current that the fit is told (right) or not told (wrong).  The
-first set of logs is the one tests/test_identify.py fits.
+first set of logs is the one tests/test_identify.py fits.  ``--markdown`` prints the table of
+docs/model.md §12 as it stands there.
 """
 
 import argparse
@@ -77,9 +78,37 @@ def run(label, logs, **kwargs):
             "undetermined": info["undetermined"], "parameters": rows}
 
 
+COLUMNS = (("X_udot", "X_u̇"), ("Y_vdot", "Y_v̇"), ("X_uu", "X_u\\|u\\|"), ("Y_vv", "Y_v\\|v\\|"),
+           ("Z_ww", "Z_w\\|w\\|"), ("M_qq", "M_q\\|q\\|"), ("N_rr", "N_r\\|r\\|"))
+
+
+def _cell(p):
+    err, se = p["error_pct"], p["rel_std_error_pct"]
+    if abs(err) < 0.005 and se < 0.005:
+        return "< 0.005"
+    e = f"{err:+.0f}" if abs(err) >= 10 else f"{err:+.1f}"
+    return f"{e} ({se:.0f})" if se >= 10 else f"{e} ({se:.1f})"
+
+
+def markdown(results):
+    """The docs table: error vs truth (the fit's relative standard error), %, one row per case."""
+    lines = ["| case | " + " | ".join(label for _, label in COLUMNS) + " | RMS scaled residual |",
+             "| --- " * (len(COLUMNS) + 2) + "|"]
+    for r in results:
+        cells = [_cell(r["parameters"][k]) for k, _ in COLUMNS]
+        lines.append(f"| {r['case']} | " + " | ".join(cells) + f" | {r['rms_scaled_residual']:.3f} |")
+    for r in results:
+        extra = [k for k in r["parameters"] if k not in dict(COLUMNS)]
+        if extra:
+            lines.append("")
+            lines.append(f"{r['case']}: " + ", ".join(f"{k} {_cell(r['parameters'][k])}" for k in extra) + ".")
+    return "\n".join(lines)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--markdown", action="store_true", help="print the table of docs/model.md section 12")
     ap.add_argument("--duration", type=float, default=40.0, help="length of each of the three logs [s]")
     ap.add_argument("--windows", default="2,5,10,20", help="window lengths to compare [s]")
     args = ap.parse_args()
@@ -96,6 +125,9 @@ def main():
     results.append(run("current -0.05 m/s, fit told still water", with_current, window_s=10.0))
     if args.json:
         print(json.dumps(results))
+        return
+    if args.markdown:
+        print(markdown(results))
         return
     print(f"three logs of {args.duration:g} s; error vs truth (fit's relative standard error), %")
     for r in results:

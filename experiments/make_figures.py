@@ -15,7 +15,9 @@ otherwise (sensor noise seed 0).  Writes
 * ``table4_closed_loop.png`` (§10): both Table IV command sets, perfect sensing and the sensor
   chain (IMU + sonar triangulation, Kalman fusion), every stepped axis.
 
-and prints one line per figure (file, size).  The PNGs are small (dpi 90) so they can be committed.
+and prints, per figure, each run's 2 % settling time / overshoot / final error of every stepped
+axis (hard logic, true state; n/s = not settled) and the file's size.  The PNGs are small (dpi 90)
+so they can be committed.
 """
 
 import argparse
@@ -26,6 +28,7 @@ import jax
 import numpy as np
 
 import jaxauv
+from jaxauv.evaluate import run_metrics
 from jaxauv.io import recommended_gains
 from jaxauv.sensors import make_sensors
 
@@ -62,6 +65,21 @@ def _setpoint(traj, axis):
     return np.asarray(traj.setpoint)[:, SETPOINT_INDEX[axis]] * AXES[axis][2]
 
 
+def report(label, traj):
+    """One line: settle / overshoot / final error per stepped axis, as docs/model.md quotes them."""
+    m = run_metrics(traj)
+    parts = []
+    for axis, (_, _, scale, unit) in AXES.items():
+        a = m[axis]
+        if a is None:
+            continue
+        settle = "n/s" if a["settling_time_s"] is None else f"{a['settling_time_s']:.1f} s"
+        final = _series(traj, axis)[1][-1] - _setpoint(traj, axis)[-1]  # the end's offset, plotted unit
+        final = f"{1e3 * final:+.1f} mm" if unit == "m" else f"{final:+.2f} deg"
+        parts.append(f"{axis} {settle} / {a['overshoot_pct']:.1f} % / {final}")
+    print(f"  {label}: " + "; ".join(parts))
+
+
 def _save(fig, path):
     fig.savefig(path, dpi=DPI)
     _plt().close(fig)
@@ -87,6 +105,8 @@ def compare_options(runs, title, path):
                bbox_to_anchor=(0.5, 0.95))
     fig.tight_layout(rect=(0, 0, 1, 0.91))
     _save(fig, path)
+    for label, traj in runs.items():
+        report(label, traj)
 
 
 def derivative_figure(on_measurement, on_error, path):
@@ -107,6 +127,10 @@ def derivative_figure(on_measurement, on_error, path):
     fig.suptitle("§7: a 10° pitch step, recommended gains, perfect sensing", fontsize=11)
     fig.tight_layout()
     _save(fig, path)
+    for label, traj in (("on the measurement", on_measurement), ("on the error", on_error)):
+        c = np.asarray(traj.command)[:5, 3]
+        print(f"  derivative {label}: pitch PID output over the first 5 ticks " + " ".join(f"{x:+.2f}" for x in c))
+        report(f"derivative {label}", traj)
 
 
 def table4_figure(runs, path):
@@ -129,6 +153,8 @@ def table4_figure(runs, path):
     fig.legend(handles, labels, loc="upper center", ncol=3, fontsize=8, frameon=False, bbox_to_anchor=(0.5, 0.96))
     fig.tight_layout(rect=(0, 0, 1, 0.93))
     _save(fig, path)
+    for (sname, label), traj in runs.items():
+        report(f"{sname}, {label}", traj)
 
 
 def main():
