@@ -46,7 +46,7 @@ def test_sensor_noise_follows_the_key(table4_runs):
 def test_without_a_key_the_run_draws_from_the_scenario_seed(vehicle32):
     from jaxauv.simulate import trace_count
 
-    sc = jaxauv.make_scenario(SET1, duration=1.0, pipe_diameter=0.8, sensors=make_sensors(seed=3))
+    sc = jaxauv.make_scenario(SET1, duration=2.0, pipe_diameter=0.8, sensors=make_sensors(seed=3))  # shares a compile below
     a = jaxauv.simulate(vehicle32, recommended_gains(), sc)  # the seed travels with the scenario
     b = jaxauv.simulate(vehicle32, recommended_gains(), sc, key=jax.random.key(3))
     np.testing.assert_array_equal(np.asarray(a.measurement), np.asarray(b.measurement))
