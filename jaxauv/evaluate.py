@@ -58,7 +58,7 @@ def trajectory_metrics(traj) -> dict:
         if abs(yf - y0) <= STEP_TOL:
             out[axis] = None
             continue
-        unit, scale = AXIS_UNITS[axis]
+        scale = AXIS_UNITS[axis][1]
         s = step_info(t, y * scale, y0 * scale, yf * scale)
         out[axis] = dict(zip(metric_names(axis), (_finite_or_none(x) for x in (
             s.rise_time, s.settling_time, s.overshoot, s.peak, s.peak_time, s.steady_state_error))))
