@@ -512,7 +512,8 @@ def read_trajectory_csv(path) -> dict[str, np.ndarray]:
     """Columns of a ``trajectory.csv`` by name (file units); raises :class:`ConfigError`.
 
     Leading ``# key = value`` lines are the log's metadata: a ``current_mps``
-    line comes back as the key ``"current_mps"`` (a (3,) array) beside the columns.
+    line comes back as the key ``"current_mps"`` (a (3,) array) beside the columns, and
+    ``"first_row"`` is the file line of the first data row (so later checks can name rows).
     Errors name the file, the row (line number in the file) and the column.
     """
     meta, header, rows, first = {}, None, [], 0
