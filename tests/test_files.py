@@ -223,6 +223,16 @@ def test_readme_tuning_example_merges_targets_per_axis_and_key(tmp_path):
     # the file-level pitch targets hold in the case that only gives its own yaw overshoot
     assert overshoot[pitch] == pytest.approx(5.0) and settling[pitch] == pytest.approx(6.0)
     assert overshoot[yaw] == pytest.approx(10.0) and not np.isfinite(settling[yaw])
+    # what the tuning report counts (tune.verify, hard logic, sensors on): the nominal plant, seed 0, the
+    # recommended gains.  A member meets its targets only if pitch does too; with the yaw target alone
+    # (the old replacing merge) this member "met its targets" while pitch never settled
+    from jaxauv.tune import make_batch, verify
+
+    report = verify(io.recommended_gains(), make_batch(spec.cases, spec.plants[:1], [0]))
+    os_, ts = report.overshoot_pct[0], report.settling_time_s[0]
+    expected = bool(os_[pitch] <= 5.0 and ts[pitch] <= 6.0 and os_[yaw] <= 10.0)  # NaN (never settles) fails
+    assert bool(report.meets[0]) == expected
+    assert not expected and not np.isfinite(ts[pitch])  # pitch does not settle in the 2 % band here
 
 
 def _error(capsys, argv):
