@@ -196,10 +196,29 @@ def derivatives(k: PlantConstants, x: PlantState, inputs: PlantInput) -> PlantSt
 
 def component_derivatives(k: PlantConstants, eta, nu, flows, current):
     """(eta', nu') as tuples of scalars from the state's components (the hot path)."""
+    d_eta, d_nu, _ = contact_derivatives(k, eta, nu, flows, current, None)
+    return d_eta, d_nu
+
+
+def contact_derivatives(k: PlantConstants, eta, nu, flows, current, wall, held=None):
+    """(eta', nu', contacts): :func:`component_derivatives` with the pipe wall's wrench added.
+
+    ``wall`` is a :class:`jaxauv.wall.WallConstants` (or None: no wall, and
+    contacts None).  contacts is ``(friction, records)`` from
+    :func:`jaxauv.wall.contact_wrench`, which ``held`` passes back to hold the
+    friction (see there).
+    """
     c = _trig(eta[3], eta[4], eta[5])
     vc = _earth_to_body(c, current[0], current[1], current[2])
     nu_r = (nu[0] - vc[0], nu[1] - vc[1], nu[2] - vc[2]) + nu[3:]
     tau = _jet_wrench(k, flows, nu_r[0])
+    ends = None
+    if wall is not None:
+        from .wall import contact_wrench
+
+        tau_wall, friction, records = contact_wrench(wall, c, eta, nu, held)
+        ends = (friction, records)
+        tau = tuple(a + b for a, b in zip(tau, tau_wall))
     cor, dmp, res = _coriolis(k.m_diag, nu_r), _damping(k, nu_r), _restoring(k, c)
     nu_dot = [(tau[i] - cor[i] - dmp[i] - res[i]) / k.m_diag[i] for i in range(6)]
     # the current's body-frame components turn with the body: d(vc)/dt = -w x vc
@@ -207,7 +226,7 @@ def component_derivatives(k: PlantConstants, eta, nu, flows, current):
     for i in range(3):
         nu_dot[i] = nu_dot[i] - turn[i]
     eta_dot = _body_to_earth(c, *nu[:3]) + _euler_rates(c, *nu[3:])
-    return eta_dot, tuple(nu_dot)
+    return eta_dot, tuple(nu_dot), ends
 
 
 def vector_field(vehicle: Vehicle, x: PlantState, inputs: PlantInput) -> PlantState:

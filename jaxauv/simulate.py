@@ -19,10 +19,11 @@ from ._util import as_float, check_field, concrete_or_none
 from .controller import Controller, controller_init, controller_step, make_controller
 from .dynamics import PlantInput, plant_constants
 from .pid import Gains, check_filter
-from .plant import plant_init, plant_substeps
+from .plant import pipe_substeps, plant_init
 from .sensors import Sensors, draw_noise, perfect_measurement, sensors_init, sensors_step
 from .sonar import Pipe, make_pipe, wall_clearance
 from .vehicle import Vehicle
+from .wall import check_reach, contact_angle, wall_constants
 
 
 class Scenario(eqx.Module):
@@ -77,9 +78,17 @@ class Scenario(eqx.Module):
 def make_scenario(setpoint=(0.0, 0.0, 0.0, 0.0, 0.0), *, current=(0.0, 0.0, 0.0), eta0=None, nu0=None,
                   duration=60.0, dt=0.01, control_period=0.1, logic="hard", mixer="desaturate", actuation="thrust",
                   smoothing=0.05, output_limit=1.0, form="parallel", anti_windup=True,
-                  derivative_on_measurement=True, pipe_diameter=0.4, sensors: Sensors | None = None,
-                  dtype=None) -> Scenario:
-    """Build a :class:`Scenario` from SI values; the control period must be a multiple of dt."""
+                  derivative_on_measurement=True, pipe_diameter=0.8, sensors: Sensors | None = None,
+                  dtype=None, vehicle: Vehicle | None = None) -> Scenario:
+    """Build a :class:`Scenario` from SI values; the control period must be a multiple of dt.
+
+    The default 0.8 m pipe is the built-in Table IV scenarios': the Table IV
+    poses (0.1 m offsets, 10 deg pitch, 5 deg yaw) swing the 1.15 m hull's nose
+    0.26 m off the axis, so a 0.6 m pipe is the least they fit (docs/model.md,
+    "Pipe wall contact").  Setpoints (every row of a schedule) and the initial
+    pose are refused with ``ValueError`` if the hull of ``vehicle`` (default:
+    the paper's, 1.15 m long, 0.05 m radius) would reach beyond the wall there.
+    """
     if not (np.isfinite(duration) and duration > 0):
         raise ValueError(f"simulation.duration_s must be finite and > 0, got {duration}")
     if not (np.isfinite(dt) and dt > 0):
@@ -92,12 +101,42 @@ def make_scenario(setpoint=(0.0, 0.0, 0.0, 0.0, 0.0), *, current=(0.0, 0.0, 0.0)
     if ticks < 1:
         raise ValueError(f"simulation.duration_s ({duration}) is shorter than one control period")
     f = lambda x: as_float(x, dtype)  # noqa: E731
+    check_poses(setpoint, eta0, pipe_diameter, vehicle)
     return Scenario(
         setpoint=f(setpoint), current=f(current), eta0=f(np.zeros(6) if eta0 is None else eta0),
         nu0=f(np.zeros(6) if nu0 is None else nu0), dt=f(dt), smoothing=f(smoothing),
         output_limit=f(output_limit), pipe=make_pipe(pipe_diameter), sensors=sensors, ticks=ticks, substeps=substeps, logic=logic, mixer=mixer, actuation=actuation,
         form=form, anti_windup=anti_windup, derivative_on_measurement=derivative_on_measurement,
     )
+
+
+_POSE_KEYS = {"setpoint": ("sway_m", "heave_m", "pitch_deg", "yaw_deg"),
+              "initial": ("y_m", "z_m", "pitch_deg", "yaw_deg")}
+
+
+def check_poses(setpoint, eta0, pipe_diameter, vehicle: Vehicle | None = None, *, where=None) -> None:
+    """Refuse (``ValueError`` naming the keys) setpoints or an initial pose the hull cannot take in the pipe.
+
+    ``setpoint`` (5,) or (ticks, 5) in AXES order, ``eta0`` (6,) or None,
+    SI; concrete values only (tracers pass).  ``where`` overrides the names
+    ``[setpoint]`` / ``[initial]`` in the message (a tuning file's case).
+    """
+    diameter = concrete_or_none(pipe_diameter)
+    sp = concrete_or_none(setpoint)
+    if diameter is None or sp is None:
+        return
+    length = 1.15 if vehicle is None else concrete_or_none(vehicle.length)
+    radius = 0.05 if vehicle is None else concrete_or_none(vehicle.radius)
+    if length is None or radius is None:
+        return
+    geom = dict(pipe_radius=0.5 * float(diameter), half_length=0.5 * float(length), hull_radius=float(radius))
+    sp = np.atleast_2d(np.asarray(sp, np.float64))
+    if sp.shape[-1] == 5:
+        check_reach(where or "[setpoint]", _POSE_KEYS["setpoint"], sp[:, 1], sp[:, 2], sp[:, 3], sp[:, 4], **geom)
+    e = concrete_or_none(eta0) if eta0 is not None else None
+    if e is not None and np.shape(e) == (6,):
+        e = np.asarray(e, np.float64)
+        check_reach("[initial]", _POSE_KEYS["initial"], e[1], e[2], e[4], e[5], **geom)
 
 
 class Trajectory(eqx.Module):
@@ -120,7 +159,13 @@ class Trajectory(eqx.Module):
     pump_flows: jax.Array
     """(N, 7) pump flows delivered at the start of the tick [m^3/s]."""
     wall_clearance: jax.Array
-    """(N,) smallest hull-to-wall gap [m]; negative is contact."""
+    """(N,) smallest hull-to-wall gap [m] at the tick's start; negative is penetration (contact)."""
+    contact_force: jax.Array
+    """(N,) peak wall contact force over the tick's substeps, the stronger end circle [N]; 0 = no contact."""
+    contact_station: jax.Array
+    """(N,) body x of that contact [m]: +l/2 the nose, -l/2 the tail; 0 when no contact."""
+    contact_angle: jax.Array
+    """(N,) its angle around the pipe looking forward [rad]: 0 right (+y), pi/2 top (-z); 0 when no contact."""
     fix_valid: jax.Array
     """(N,) whether the sonars gave a valid fix at the tick (all true with perfect sensing)."""
     faults: jax.Array
@@ -147,7 +192,7 @@ def trace_count() -> int:
 
 
 def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
-            vectorised: bool = False, gradient_window: int | None = None) -> Trajectory:
+            vectorised: bool = False, gradient_window: int | None = None, skip_far: bool = False) -> Trajectory:
     """Un-jitted closed loop (compose it inside your own jit / vmap / grad).
 
     ``vectorised=True`` selects the plant layout made for ``jax.vmap`` over many
@@ -158,6 +203,10 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
     loop state is passed through ``stop_gradient`` every that many ticks, so a
     gradient sees the sensitivity of each window to its own parameters but not
     through earlier windows.  The forward values are unchanged.
+
+    ``skip_far`` skips the wall contact's arithmetic in control periods when
+    the hull is far from the wall (:func:`jaxauv.plant.pipe_substeps`): worth it
+    for one vehicle (what :func:`simulate` sets), not under ``vmap``.
     """
     _TRACES["rollout"] += 1
     sensors = scenario.sensors
@@ -171,6 +220,8 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
     dt = scenario.dt.astype(dtype)
 
     pipe = scenario.pipe
+    wall = None if pipe.wall is None else wall_constants(pipe.wall, pipe.radius, vehicle,
+                                                         smooth=scenario.logic == "smooth")
     hull_radius = vehicle.radius
     length = vehicle.length
 
@@ -187,10 +238,12 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
             sens, (meas, info) = sensors_step(sensors, sens, (plant, pipe), noise=noise)
             fix_valid = info.fix_valid
         ctrl, flows = controller_step(params, ctrl, sp, meas)
-        nxt = plant_substeps(consts, plant, PlantInput(flow_command=flows, current=current), dt,
-                             scenario.substeps, vectorised=vectorised)
+        nxt, touch = pipe_substeps(consts, plant, PlantInput(flow_command=flows, current=current), dt,
+                                   scenario.substeps, wall, vectorised=vectorised, skip_far=skip_far)
         clearance = wall_clearance(pipe, hull_radius, plant.eta, length)
-        out = (plant.eta, plant.nu, meas, ctrl.command, flows, plant.flows, clearance, fix_valid)
+        angle = jnp.where(touch.force > 0, contact_angle(touch.ny, touch.nz), 0.0)
+        out = (plant.eta, plant.nu, meas, ctrl.command, flows, plant.flows, clearance, fix_valid,
+               (touch.force, touch.station, angle))
         return (nxt, ctrl, sens), out
 
     plant0 = plant_init(vehicle, scenario.eta0, scenario.nu0)
@@ -203,12 +256,12 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
         keys = draw_noise(sensors, k_run, (scenario.ticks,), dtype)  # one draw for the whole run
         meas0 = perfect_measurement(plant0)  # the first estimate is the declared start
     ctrl0 = controller_init(params, meas0)
-    (_, ctrl, _), (eta, nu, meas, cmd, flows, pump, clearance, fix_valid) = jax.lax.scan(
+    (_, ctrl, _), (eta, nu, meas, cmd, flows, pump, clearance, fix_valid, touch) = jax.lax.scan(
         tick, (plant0, ctrl0, sens0), (setpoints, keys, jnp.arange(scenario.ticks)))
     t = jnp.arange(scenario.ticks, dtype=dtype) * scenario.control_period.astype(dtype)
     return Trajectory(t=t, eta=eta, nu=nu, setpoint=setpoints, measurement=meas, command=cmd,
-                      flows=flows, pump_flows=pump, wall_clearance=clearance, fix_valid=fix_valid,
-                      faults=ctrl.faults)
+                      flows=flows, pump_flows=pump, wall_clearance=clearance, contact_force=touch[0],
+                      contact_station=touch[1], contact_angle=touch[2], fix_valid=fix_valid, faults=ctrl.faults)
 
 
 _rollout_jit = eqx.filter_jit(rollout)
@@ -224,7 +277,7 @@ def simulate(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None) ->
     period = concrete_or_none(scenario.control_period)
     if period is not None:
         check_filter(gains, float(period))
-    return _rollout_jit(vehicle, gains, scenario, key=key)
+    return _rollout_jit(vehicle, gains, scenario, key=key, skip_far=True)
 
 
 @functools.partial(jax.jit, static_argnames=("in_axes",))

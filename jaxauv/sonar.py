@@ -24,13 +24,16 @@ import numpy as np
 
 from ._util import as_float, check_field, safe_norm, safe_sqrt, sincos
 from .dynamics import _body_to_earth, _trig
+from .wall import Wall, make_wall
 
 
 class Pipe(eqx.Module):
     """A straight circular pipe whose axis is the earth x axis through y = z = 0."""
 
     diameter: jax.Array
-    """Inner diameter D [m] (0.4)."""
+    """Inner diameter D [m] (0.8 in the built-in scenarios)."""
+    wall: Wall | None = eqx.field(default_factory=make_wall)
+    """Contact parameters of its wall (:mod:`jaxauv.wall`); None is no wall (open water, the hull passes through)."""
 
     def __check_init__(self):
         check_field("pipe.diameter (diameter_m)", self.diameter, unit="m", positive=True)
@@ -41,9 +44,9 @@ class Pipe(eqx.Module):
         return 0.5 * self.diameter
 
 
-def make_pipe(diameter=0.4) -> Pipe:
-    """A :class:`Pipe` of the given inner diameter [m]."""
-    return Pipe(diameter=as_float(diameter))
+def make_pipe(diameter=0.4, wall: Wall | None = None) -> Pipe:
+    """A :class:`Pipe` of the given inner diameter [m], its wall :func:`jaxauv.wall.make_wall`'s unless given."""
+    return Pipe(diameter=as_float(diameter), wall=make_wall() if wall is None else wall)
 
 
 class SonarArray(eqx.Module):
