@@ -55,9 +55,13 @@ def _run(vehicle, scenario, gains, seed=0):
 
 
 def _metrics(traj):
-    from .evaluate import run_metrics
+    from .evaluate import contact_warning, run_metrics
 
-    return run_metrics(traj)
+    metrics = run_metrics(traj)
+    warning = contact_warning(metrics)
+    if warning:
+        print(warning, file=sys.stderr)
+    return metrics
 
 
 def cmd_simulate(args):
@@ -97,6 +101,10 @@ def cmd_evaluate(args):
     print(f"min wall clearance {metrics['min_wall_clearance_m']:.4f} m, wall contact: {metrics['wall_contact']}, "
           f"sonar fixes {100 * metrics['sonar_fix_fraction']:.0f} % of ticks, controller faults "
           f"{metrics['controller_faults']}")
+    if metrics["wall_contact"]:
+        print(f"wall contact from t = {metrics['first_contact_time_s']:.2f} s, peak force "
+              f"{metrics['peak_contact_force_n']:.3g} N at the {metrics['contact_place'] or 'wall'}, max penetration "
+              f"{1e3 * metrics['max_penetration_m']:.3g} mm")
 
 
 def _gains(name, period):

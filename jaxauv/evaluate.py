@@ -86,12 +86,49 @@ def error_split(traj, window_s: float = 20.0) -> dict:
 def run_metrics(traj) -> dict:
     """Per-axis step metrics plus the run-level figures ``jaxauv evaluate`` and ``metrics.json`` report."""
     out = trajectory_metrics(traj)
-    clearance = np.asarray(traj.wall_clearance, np.float64)
-    out["min_wall_clearance_m"] = float(np.min(clearance))
-    out["wall_contact"] = bool(np.any(clearance <= 0.0))
+    out.update(contact_metrics(traj))
     out["sonar_fix_fraction"] = float(np.mean(np.asarray(traj.fix_valid)))
     out["controller_faults"] = int(np.asarray(traj.faults))
     return out
+
+
+def contact_metrics(traj) -> dict:
+    """The run's wall contact: ``min_wall_clearance_m``, ``max_penetration_m``, ``wall_contact``,
+    ``first_contact_time_s``, ``peak_contact_force_n``, ``contact_time_s`` (when the peak was),
+    ``contact_station_m`` (body x: + nose, - tail), ``contact_angle_deg`` (around the pipe looking
+    forward: 0 right, 90 top) and ``contact_place`` ("nose, upper left"); the place and times are
+    None without contact.  A tick is in contact when the wall pushed (force > 0) or the hull's
+    surface reached the wall at its start (clearance <= 0).
+    """
+    from .wall import describe_place
+
+    t = np.asarray(traj.t, np.float64)
+    clearance = np.asarray(traj.wall_clearance, np.float64)
+    force = np.asarray(traj.contact_force, np.float64)
+    touched = (force > 0.0) | (clearance <= 0.0)
+    out = {"min_wall_clearance_m": float(np.min(clearance)),
+           "max_penetration_m": float(max(0.0, -np.min(clearance))),
+           "wall_contact": bool(np.any(touched)),
+           "first_contact_time_s": float(t[np.argmax(touched)]) if np.any(touched) else None,
+           "peak_contact_force_n": float(np.max(force)),
+           "contact_time_s": None, "contact_station_m": None, "contact_angle_deg": None, "contact_place": None}
+    if np.any(force > 0.0):
+        i = int(np.argmax(force))
+        station = float(np.asarray(traj.contact_station, np.float64)[i])
+        angle = float(np.asarray(traj.contact_angle, np.float64)[i])
+        out.update(contact_time_s=float(t[i]), contact_station_m=station, contact_angle_deg=math.degrees(angle),
+                   contact_place=describe_place(station, angle))
+    return out
+
+
+def contact_warning(metrics: dict) -> str | None:
+    """The one-line warning for a run that touched the wall (None if it did not)."""
+    if not metrics.get("wall_contact"):
+        return None
+    where = (f"peak {metrics['peak_contact_force_n']:.2g} N at the {metrics['contact_place']}"
+             if metrics.get("contact_place") else "surface at the wall")
+    return (f"warning: hull touched the pipe wall at t = {metrics['first_contact_time_s']:.1f} s ({where}, "
+            f"penetration up to {1e3 * metrics['max_penetration_m']:.2g} mm)")
 
 
 def bang_bang_time(vehicle, axis: str, step: float) -> float:

@@ -35,7 +35,7 @@ _SECTIONS: dict[str, dict[str, object]] = {
                 "inertia_kgm2": None, "A_1_m2": None, "A_7_m2": None, "L_J_m": None,
                 "pump_max_flow_lps": 0.03, "pump_time_constant_s": 0.2,
                 **{name: None for name in TABLE_II_NAMES}},
-    "environment": {"current_mps": [0.0, 0.0, 0.0], "pipe_diameter_m": 0.4},
+    "environment": {"current_mps": [0.0, 0.0, 0.0], "pipe_diameter_m": 0.8},
     "simulation": {"duration_s": 60.0, "dt_s": 0.01, "control_period_s": 0.1},
     "initial": {"x_m": 0.0, "y_m": 0.0, "z_m": 0.0, "roll_deg": 0.0, "pitch_deg": 0.0, "yaw_deg": 0.0},
     "setpoint": {"surge_mps": 0.0, "sway_m": 0.0, "heave_m": 0.0, "pitch_deg": 0.0, "yaw_deg": 0.0},
@@ -257,9 +257,10 @@ def _scenario_and_seed(path, doc: dict):
         raise ConfigError(f"{path}: [environment] pipe_diameter_m: {diameter} m does not fit the hull "
                           f"(diameter {2 * float(vehicle.radius):.3f} m)")
     sensors, seed = sensors_from_table(path, s["sensors"], period, diameter, float(vehicle.radius))
+    _check_poses(path, setpoint, eta0, diameter, vehicle)
     scenario = make_scenario(
         setpoint, current=_vector(path, "[environment] current_mps", s["environment"]["current_mps"], 3),
-        pipe_diameter=diameter, sensors=sensors,
+        pipe_diameter=diameter, sensors=sensors, vehicle=vehicle,
         eta0=eta0, duration=duration, dt=dt, control_period=period, logic=c["logic"], mixer=c["mixer"],
         actuation=c["actuation"],
         smoothing=_number(path, "[controller] smoothing", c["smoothing"], positive=True),
@@ -268,6 +269,16 @@ def _scenario_and_seed(path, doc: dict):
         derivative_on_measurement=c["derivative_on_measurement"],
     )
     return vehicle, scenario, seed
+
+
+def _check_poses(path, setpoint, eta0, diameter, vehicle, where=None):
+    """ConfigError naming the file and the keys for a pose the hull cannot take in the pipe."""
+    from .simulate import check_poses
+
+    try:
+        check_poses(setpoint, eta0, diameter, vehicle, where=where)
+    except ValueError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
 
 
 def load_scenario(path) -> tuple[Vehicle, Scenario]:
@@ -509,6 +520,7 @@ def load_tuning(path) -> TuningSpec:
                       else _targets_table(path, f"{where}.targets", c["targets"], clearance))
         if not table:
             raise ConfigError(f"{path}: [{where}] targets: no targets for this case (give [targets.<axis>])")
+        _check_poses(path, setpoint, None, scenario.pipe.diameter, vehicle, where=f"[{where}]")
         scen = dataclasses.replace(scenario, setpoint=as_float(setpoint, dtype), current=as_float(current, dtype))
         cases.append((str(c.get("name", f"case{i}")), scen, Targets.from_dict(table, clr, dtype)))
     plants = [("nominal", vehicle)]

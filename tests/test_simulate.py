@@ -121,11 +121,18 @@ def test_batched_layout_equals_single_runs(x64):
     v = jaxauv.paper_vehicle()
     g = recommended_gains()
     sc = jaxauv.make_scenario(SET1, current=[-0.05, 0.0, 0.0], duration=3.0)
-    sps = jnp.stack([sc.setpoint, -sc.setpoint, 0.5 * sc.setpoint])
-    scs = jax.tree.map(lambda x: jnp.broadcast_to(x, (3,) + x.shape), sc)
-    scs = eqx.tree_at(lambda s: s.setpoint, scs, sps)
+    sps = jnp.stack([sc.setpoint, -sc.setpoint, 0.5 * sc.setpoint, sc.setpoint])
+    # the last run starts beside the wall, heading into it: it hits, bounces and slides (contact in both layouts)
+    eta0 = jnp.zeros((4, 6)).at[3].set(jnp.asarray([0.0, 0.33, 0.0, 0.0, 0.0, 0.05]))
+    nu0 = jnp.zeros((4, 6)).at[3].set(jnp.asarray([0.1, 0.1, 0.0, 0.2, 0.0, 0.1]))
+    scs = jax.tree.map(lambda x: jnp.broadcast_to(x, (4,) + x.shape), sc)
+    scs = eqx.tree_at(lambda s: (s.setpoint, s.eta0, s.nu0), scs, (sps, eta0, nu0))
     batch = jaxauv.simulate_batch(v, g, scs, in_axes=(None, None, 0))
-    for i in range(3):
-        one = jaxauv.simulate(v, g, eqx.tree_at(lambda s: s.setpoint, sc, sps[i]))
+    assert float(jnp.max(batch.contact_force[3])) > 0.5 and float(jnp.max(batch.contact_force[0])) == 0.0
+    for i in range(4):
+        one = jaxauv.simulate(v, g, eqx.tree_at(lambda s: (s.setpoint, s.eta0, s.nu0), sc, (sps[i], eta0[i], nu0[i])))
         np.testing.assert_allclose(np.asarray(batch.eta[i]), np.asarray(one.eta), rtol=0, atol=1e-12)
         np.testing.assert_allclose(np.asarray(batch.flows[i]), np.asarray(one.flows), rtol=0, atol=1e-16)
+        for name in ("contact_force", "contact_station", "contact_angle"):
+            np.testing.assert_allclose(np.asarray(getattr(batch, name)[i]), np.asarray(getattr(one, name)),
+                                       rtol=0, atol=1e-12)
