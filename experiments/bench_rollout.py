@@ -96,7 +96,8 @@ def bench_numpy(vehicle, gains, duration, repeats):
 def bench_single(vehicle, gains, scenario, repeats):
     steps = scenario.ticks * scenario.substeps
     t0 = time.perf_counter()
-    compiled = jax.jit(jaxauv.rollout).lower(vehicle, gains, scenario).compile()
+    # skip_far: what jaxauv.simulate runs for one vehicle (the wall contact only near the wall)
+    compiled = jax.jit(lambda v, g, s: jaxauv.rollout(v, g, s, skip_far=True)).lower(vehicle, gains, scenario).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(vehicle, gains, scenario))  # first execution, not timed
     times = _timed(lambda: jax.block_until_ready(compiled(vehicle, gains, scenario)), repeats)

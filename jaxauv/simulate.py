@@ -241,7 +241,8 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
         nxt, touch = pipe_substeps(consts, plant, PlantInput(flow_command=flows, current=current), dt,
                                    scenario.substeps, wall, vectorised=vectorised, skip_far=skip_far)
         clearance = wall_clearance(pipe, hull_radius, plant.eta, length)
-        angle = jnp.where(touch.force > 0, contact_angle(touch.ny, touch.nz), 0.0)
+        hit = touch.force > 0  # (the angle's inputs are guarded too: atan2(0, 0) has a NaN gradient)
+        angle = jnp.where(hit, contact_angle(touch.ny, jnp.where(hit, touch.nz, -1.0)), 0.0)
         out = (plant.eta, plant.nu, meas, ctrl.command, flows, plant.flows, clearance, fix_valid,
                (touch.force, touch.station, angle))
         return (nxt, ctrl, sens), out

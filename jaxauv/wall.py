@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._util import as_float, check_field, softplus_eps
+from ._util import as_float, check_field, safe_sqrt, softplus_eps
 from .dynamics import _cross
 
 class Wall(eqx.Module):
@@ -212,7 +212,7 @@ def record_peak(w: WallConstants, record: ContactRecord, ends) -> ContactRecord:
 
 def finish_record(record: ContactRecord) -> ContactRecord:
     """The tick's record with the force as a magnitude [N] (folded as its square)."""
-    return record._replace(force=jnp.sqrt(record.force))
+    return record._replace(force=safe_sqrt(record.force))  # zero gradient, not NaN, without contact
 
 
 def contact_angle(ny, nz):

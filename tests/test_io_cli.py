@@ -39,10 +39,11 @@ def write(tmp_path, name, text):
 
 
 def test_scenario_loads_in_si(tmp_path):
-    vehicle, sc = load_scenario(write(tmp_path, "s.toml", GOOD + "[initial]\nyaw_deg = 90.0\nz_m = 0.05\n"))
+    # (yaw 30 deg: the 1.15 m hull cannot lie across the 0.8 m pipe at 90 deg, which is refused)
+    vehicle, sc = load_scenario(write(tmp_path, "s.toml", GOOD + "[initial]\nyaw_deg = 30.0\nz_m = 0.05\n"))
     np.testing.assert_allclose(np.asarray(sc.setpoint), [0, 0.1, -0.1, np.radians(10), np.radians(5)], rtol=1e-6)
     assert sc.ticks == 30 and sc.substeps == 10
-    assert float(sc.eta0[5]) == pytest.approx(np.pi / 2, rel=1e-6) and float(sc.eta0[2]) == pytest.approx(0.05)
+    assert float(sc.eta0[5]) == pytest.approx(np.pi / 6, rel=1e-6) and float(sc.eta0[2]) == pytest.approx(0.05)
     assert float(vehicle.hydro.Y_vv) == pytest.approx(-47.4)
 
 

@@ -336,3 +336,25 @@ def test_readme_python_make_scenario_fits_and_touches_no_wall():
     short = eval(re.sub(r"duration=[0-9.]+", "duration=20.0", call), {"jaxauv": jaxauv})
     m = run_metrics(jaxauv.simulate(jaxauv.paper_vehicle(), recommended_gains(), short))
     assert scenario.ticks == 600 and not m["wall_contact"] and m["min_wall_clearance_m"] > 0.05
+
+
+def test_smooth_plant_gradient_is_finite_at_rest_and_matches_finite_differences(x64):
+    v = jaxauv.paper_vehicle()
+    k = plant_constants(v)
+    inputs = PlantInput(flow_command=jnp.zeros(7), current=jnp.zeros(3))
+
+    @jax.jit
+    def final_z(stiffness, y0):
+        w = wall_constants(make_wall(stiffness=stiffness), 0.2, v, smooth=True)
+        x = plant_init(v, jnp.stack([0.0, y0, 0.0, 0.0, 0.0, 0.0]), jnp.asarray([0.05, 0.1, 0.0, 0.0, 0.0, 0.1]))
+        x, rec = pipe_substeps(k, x, inputs, jnp.float64(0.01), 10, w)
+        return x.eta[1] + rec.force
+
+    grad = jax.jit(jax.grad(final_z, argnums=(0, 1)))
+    for y0 in (0.0, 0.145):  # on the axis (at rest there in y) and pressing into the wall
+        g = [float(x) for x in grad(2000.0, y0)]
+        assert all(np.isfinite(g))
+    fd = [(float(final_z(2000.0 + 1.0, 0.145)) - float(final_z(2000.0 - 1.0, 0.145))) / 2.0,
+          (float(final_z(2000.0, 0.145 + 1e-6)) - float(final_z(2000.0, 0.145 - 1e-6))) / 2e-6]
+    np.testing.assert_allclose(g, fd, rtol=1e-4)
+    assert abs(g[0]) > 1e-6  # the wall matters there
