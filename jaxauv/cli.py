@@ -279,6 +279,9 @@ def cmd_identify(args):
     print(f"wrote {args.out} (paste its keys into a scenario's [vehicle] section)")
 
 
+_EXTRA_HANDLERS = {}  # subcommands registered by their own modules
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="jaxauv", description="Differentiable simulator of the in-pipe AUV.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -312,6 +315,8 @@ def build_parser():
     s.add_argument("--current-mps", nargs=3, type=float, default=[0.0, 0.0, 0.0], metavar=("X", "Y", "Z"),
                    help="known water current, earth frame (default still water)")
     s.add_argument("--window-s", type=float, help="multiple-shooting window length (default 10 s)")
+    from .firmware_export import register as _register_firmware
+    _EXTRA_HANDLERS.update(_register_firmware(sub))
     return p
 
 
@@ -320,7 +325,7 @@ def main(argv=None):
     from .io import ConfigError
 
     handlers = {"simulate": cmd_simulate, "evaluate": cmd_evaluate, "openloop": cmd_openloop, "jets": cmd_jets,
-                "tune": cmd_tune, "identify": cmd_identify}
+                "tune": cmd_tune, "identify": cmd_identify, **_EXTRA_HANDLERS}
     try:
         handlers[args.command](args)
     except _Fail as exc:

@@ -1,0 +1,73 @@
+#include "controller.h"
+#include "fw_math.h"
+
+#define YAW 4
+
+void controller_init(const ctl_params_t *p, ctl_state_t *s, const float *measurement)
+{
+    float d0[FW_AXES];
+    int use = p->derivative_on_measurement && measurement;
+    for (int i = 0; i < FW_AXES; i++) d0[i] = use && fw_isfinite(measurement[i]) ? -measurement[i] : 0.0f;
+    pid_init(&p->pid, &s->pid, use ? d0 : 0);
+    for (int i = 0; i < FW_AXES; i++) s->command[i] = 0.0f;
+    s->faults = 0;
+}
+
+void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, ctl_out_t *out)
+{
+    pid_in_t pin;
+    int finite[FW_AXES];
+    int bad = 0;
+    for (int i = 0; i < FW_AXES; i++) {
+        float e = in->setpoint[i] - in->measurement[i];
+        if (i == YAW) e = fw_wrap_angle(e);
+        finite[i] = fw_isfinite(e);
+        bad |= !finite[i];
+        pin.error[i] = finite[i] ? e : 0.0f;
+        pin.derivative_input[i] = p->derivative_on_measurement ? (finite[i] ? -in->measurement[i] : 0.0f)
+                                                               : pin.error[i];
+    }
+    pid_state_t old = s->pid;
+    pid_out_t pout;
+    pid_step(&p->pid, &s->pid, &pin, &pout);
+    /* hold the axes that saw a bad sample */
+    for (int i = 0; i < FW_AXES; i++) {
+        if (!finite[i]) {
+            s->pid.integrator[i] = old.integrator[i];
+            s->pid.filter[i] = old.filter[i];
+        } else {
+            s->command[i] = pout.u[i];
+        }
+    }
+    /* axis_flows_squared: rows picked by the command's sign, summed in Q^2 */
+    float flows_sq[FW_PUMPS];
+    float q2 = p->max_flow * p->max_flow;
+    for (int j = 0; j < FW_PUMPS; j++) {
+        float acc = 0.0f;
+        for (int i = 0; i < FW_AXES; i++) {
+            float c = s->command[i];
+            float h = c > 0.0f ? 1.0f : 0.0f;
+            float plus = p->table[2 * i][j], minus = p->table[2 * i + 1][j];
+            float row_sq = h * (plus * plus) + (1.0f - h) * (minus * minus);
+            float weight = p->actuation ? fw_absf(c) : c * c;
+            acc = acc + weight * row_sq;
+        }
+        flows_sq[j] = q2 * acc;
+    }
+    /* mix */
+    if (p->mixer) {
+        /* XLA divides by a broadcast scalar as a multiply by its reciprocal: so does this */
+        float inv_q2 = 1.0f / q2;
+        float load_max = flows_sq[0] * inv_q2;
+        for (int j = 1; j < FW_PUMPS; j++) load_max = fw_maxf(load_max, flows_sq[j] * inv_q2);
+        float inv_peak = 1.0f / fw_maxf(load_max, 1.0f);
+        for (int j = 0; j < FW_PUMPS; j++) flows_sq[j] = flows_sq[j] * inv_peak;
+    }
+    for (int j = 0; j < FW_PUMPS; j++) {
+        float f = fw_clipf(fw_safe_sqrt(flows_sq[j]), 0.0f, p->max_flow);
+        int ok = fw_isfinite(f);
+        bad |= !ok;
+        out->flows[j] = ok ? f : 0.0f;
+    }
+    s->faults += bad;
+}

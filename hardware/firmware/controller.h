@@ -1,0 +1,39 @@
+/* The controller: PID per axis -> switching table -> mixer -> pump flows.
+ * The C twin of jaxauv.controller.controller_step with logic = "hard". */
+#ifndef FW_CONTROLLER_H
+#define FW_CONTROLLER_H
+
+#include "pid.h"
+
+#define FW_PUMPS 7
+#define FW_ROWS 10 /* +X -X +Y -Y +Z -Z +M -M +N -N */
+
+typedef struct {
+    pid_params_t pid;
+    float table[FW_ROWS][FW_PUMPS]; /* flow ratios Q_i / Q_max [-] */
+    float max_flow;                 /* Q_max of one pump [m^3/s] */
+    uint8_t mixer;                  /* 0 clip, 1 desaturate */
+    uint8_t actuation;              /* 0 flow, 1 thrust */
+    uint8_t derivative_on_measurement;
+} ctl_params_t;
+
+typedef struct {
+    pid_state_t pid;
+    float command[FW_AXES]; /* last per-axis command [-] */
+    int32_t faults;         /* samples with a non-finite error or flow (replaced) */
+} ctl_state_t;
+
+typedef struct {
+    float setpoint[FW_AXES];    /* surge [m/s], sway [m], heave [m], pitch [rad], yaw [rad] */
+    float measurement[FW_AXES];
+} ctl_in_t;
+
+typedef struct {
+    float flows[FW_PUMPS]; /* pump flows [m^3/s], finite, in [0, max_flow] */
+} ctl_out_t;
+
+/* at rest; with derivative on measurement and measurement != NULL the filter starts at -measurement */
+void controller_init(const ctl_params_t *p, ctl_state_t *s, const float *measurement);
+void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, ctl_out_t *out);
+
+#endif

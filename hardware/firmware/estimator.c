@@ -1,0 +1,210 @@
+#include "estimator.h"
+#include "fw_math.h"
+
+#define MAD_TO_SIGMA 0x1.7b8bacp+0f /* float32(1.4826) */
+#define TWO_SQRT3 0x1.bb67aep+1f    /* float32(2 sqrt 3) */
+
+/* R = Rz(psi) Ry(theta) Rx(phi) as (cf, sf, ct, st, cp, sp), and the earth (y, z) of R (x, y, z) */
+typedef struct { float cf, sf, ct, st, cp, sp; } trig_t;
+
+static trig_t trig(const float a[3])
+{
+    trig_t t;
+    fw_sincos(a[0], &t.sf, &t.cf);
+    fw_sincos(a[1], &t.st, &t.ct);
+    fw_sincos(a[2], &t.sp, &t.cp);
+    return t;
+}
+
+static void body_to_earth_yz(const trig_t *c, float x, float y, float z, float *ey, float *ez)
+{
+    *ey = (c->sp * c->ct * x + (c->cp * c->cf + c->sf * c->st * c->sp) * y)
+          + (c->st * c->sp * c->cf - c->cp * c->sf) * z;
+    *ez = (-c->st * x + c->ct * c->sf * y) + c->ct * c->cf * z;
+}
+
+void est_init(const est_params_t *p, est_state_t *s, const est_start_t *st)
+{
+    (void)p;
+    for (int w = 0; w < FW_HAMPEL_WINDOW; w++)
+        for (int j = 0; j < FW_SONARS; j++) s->hampel_values[w][j] = st->ranges[j];
+    for (int j = 0; j < FW_SONARS; j++) {
+        s->hampel_last[j] = st->ranges[j];
+        s->hampel_accepted[j] = 0;
+    }
+    for (int a = 0; a < 2; a++) {
+        s->kalman_mean[a][0] = st->position[a];
+        s->kalman_mean[a][1] = st->velocity[a];
+        s->kalman_cov[a][0][0] = st->position_std * st->position_std;
+        s->kalman_cov[a][0][1] = 0.0f;
+        s->kalman_cov[a][1][0] = 0.0f;
+        s->kalman_cov[a][1][1] = st->velocity_std * st->velocity_std;
+        s->fix[a] = st->position[a];
+        s->estimate[a] = st->position[a];
+    }
+    for (int i = 0; i < 3; i++) {
+        s->attitude[i] = st->attitude[i];
+        s->attitude0[i] = st->attitude[i];
+    }
+    s->tick = 0;
+}
+
+/* median of 7 (min/max are exact, so any sorting order gives the network's value) */
+static float median7(const float v[FW_HAMPEL_WINDOW])
+{
+    float a[FW_HAMPEL_WINDOW];
+    for (int i = 0; i < FW_HAMPEL_WINDOW; i++) {
+        float x = v[i];
+        int k = i;
+        while (k > 0 && a[k - 1] > x) { a[k] = a[k - 1]; k--; }
+        a[k] = x;
+    }
+    return a[FW_HAMPEL_WINDOW / 2];
+}
+
+static void attitude_step(const est_params_t *p, est_state_t *s, float att[3], const float rates[3])
+{
+    float s_phi, c_phi, s_th, c_th;
+    fw_sincos(s->attitude[0], &s_phi, &c_phi);
+    fw_sincos(s->attitude[1], &s_th, &c_th);
+    float pr = rates[0], q = rates[1], r = rates[2];
+    float lateral = q * s_phi + r * c_phi;
+    if (fw_absf(c_th) < 0x1.0624dep-10f) c_th = c_th < 0.0f ? -0x1.0624dep-10f : 0x1.0624dep-10f;
+    float ts = p->attitude_period, k = p->attitude_gain;
+    float pred[3] = {s->attitude[0] + ts * (pr + lateral * s_th / c_th),
+                     s->attitude[1] + ts * (q * c_phi - r * s_phi),
+                     s->attitude[2] + ts * lateral / c_th};
+    for (int i = 0; i < 3; i++) att[i] = pred[i] + k * fw_wrap_angle(att[i] - pred[i]);
+    att[2] = fw_wrap_angle(att[2]);
+    for (int i = 0; i < 3; i++) s->attitude[i] = att[i];
+}
+
+/* triangulate, three beams: circumcentre of the wall points rotated into earth axes */
+static int triangulate(const est_params_t *p, const float ranges[FW_SONARS], const uint8_t ok[FW_SONARS],
+                       const float att[3], float offset[2])
+{
+    int all_ok = 1;
+    float py[FW_SONARS], pz[FW_SONARS];
+    trig_t c = trig(att);
+    for (int j = 0; j < FW_SONARS; j++) {
+        float x = ranges[j];
+        int beam_ok = fw_isfinite(x) && x >= p->min_range && x <= p->max_range && ok[j];
+        all_ok &= beam_ok;
+        float r = beam_ok ? x : 1.0f;
+        float sa, ca;
+        fw_sincos(p->angles[j], &sa, &ca);
+        float by = p->mounts[3 * j + 1] + r * ca;
+        float bz = p->mounts[3 * j + 2] + r * (-sa);
+        body_to_earth_yz(&c, p->mounts[3 * j], by, bz, &py[j], &pz[j]);
+    }
+    float b0 = py[1] - py[0], b1 = pz[1] - pz[0];
+    float c0 = py[2] - py[0], c1 = pz[2] - pz[0];
+    float d0 = c0 - b0, d1 = c1 - b1;
+    float sides2 = ((b0 * b0 + b1 * b1) + (c0 * c0 + c1 * c1)) + (d0 * d0 + d1 * d1);
+    float cross = b0 * c1 - b1 * c0;
+    float quality = TWO_SQRT3 * fw_absf(cross) / (sides2 > 0.0f ? sides2 : 1.0f);
+    int valid = all_ok && quality >= p->min_quality;
+    if (!valid) return 0; /* the caller keeps the previous fix */
+    float l1 = (c0 * (c0 - b0) + c1 * (c1 - b1)) / (2.0f * cross);
+    float cy = (py[0] + 0.5f * b0) + l1 * (-b1);
+    float cz = (pz[0] + 0.5f * b1) + l1 * b0;
+    offset[0] = -cy;
+    offset[1] = -cz;
+    return 1;
+}
+
+static void kalman_step(const est_params_t *p, est_state_t *s, const float z[2], const float a[2], int ok,
+                        float position[2])
+{
+    for (int i = 0; i < 2; i++) {
+        float *x = s->kalman_mean[i];
+        float (*P)[2] = s->kalman_cov[i];
+        float r2 = p->kalman_r[i] * p->kalman_r[i];
+        /* XLA divides by a broadcast denominator as a multiply by its reciprocal: so does this */
+        float inv = 1.0f / (P[0][0] + r2);
+        float g0 = ok ? P[0][0] * inv : 0.0f;
+        float g1 = ok ? P[1][0] * inv : 0.0f;
+        float innov = z[i] - x[0];
+        float xp = x[0] + g0 * innov, xv = x[1] + g1 * innov;
+        float n00 = P[0][0] - g0 * P[0][0], n01 = P[0][1] - g0 * P[0][1];
+        float n10 = P[1][0] - g1 * P[0][0], n11 = P[1][1] - g1 * P[0][1];
+        float p00 = 0.5f * (n00 + n00), p01 = 0.5f * (n01 + n10), p11 = 0.5f * (n11 + n11);
+        position[i] = xp;
+        float T = p->kalman_period;
+        float q2 = p->kalman_q[i] * p->kalman_q[i];
+        x[0] = (xp + T * xv) + 0.5f * T * T * a[i];
+        x[1] = xv + T * a[i];
+        P[0][0] = ((p00 + 2.0f * T * p01) + T * T * p11) + q2 * (T * (T * T)) / 3.0f;
+        P[0][1] = (p01 + T * p11) + q2 * (T * T) / 2.0f;
+        P[1][0] = P[0][1];
+        P[1][1] = p11 + q2 * T;
+    }
+}
+
+void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out_t *out)
+{
+    /* the IMU reads relative to its reset: add the declared start back */
+    float att[3] = {in->attitude[0] + s->attitude0[0], in->attitude[1] + s->attitude0[1],
+                    fw_wrap_angle(in->attitude[2] + s->attitude0[2])};
+    if (p->attitude_filter) attitude_step(p, s, att, in->rates);
+
+    int due = p->sonar_every <= 1 || (s->tick % p->sonar_every) == 0;
+    /* Hampel: in-range, echoed samples enter the window; a spike far from the median is replaced */
+    float values[FW_HAMPEL_WINDOW][FW_SONARS];
+    uint8_t accepted[FW_SONARS];
+    float last[FW_SONARS];
+    for (int j = 0; j < FW_SONARS; j++) {
+        float x = in->ranges[j];
+        int ok = in->echo[j] && due && x >= p->hampel_lower && x <= p->hampel_upper;
+        float col[FW_HAMPEL_WINDOW], dev[FW_HAMPEL_WINDOW];
+        for (int w = 0; w < FW_HAMPEL_WINDOW; w++) {
+            float shifted = w + 1 < FW_HAMPEL_WINDOW ? s->hampel_values[w + 1][j] : x;
+            col[w] = ok ? shifted : s->hampel_values[w][j];
+            values[w][j] = col[w];
+        }
+        float med = median7(col);
+        for (int w = 0; w < FW_HAMPEL_WINDOW; w++) dev[w] = fw_absf(col[w] - med);
+        float mad = median7(dev);
+        float threshold = fw_maxf(p->hampel_n_sigma * MAD_TO_SIGMA * mad, p->hampel_floor);
+        accepted[j] = ok && fw_absf(x - med) <= threshold;
+        last[j] = accepted[j] ? x : s->hampel_last[j];
+    }
+    if (due) {
+        for (int j = 0; j < FW_SONARS; j++) {
+            for (int w = 0; w < FW_HAMPEL_WINDOW; w++) s->hampel_values[w][j] = values[w][j];
+            s->hampel_accepted[j] = accepted[j];
+            s->hampel_last[j] = last[j];
+        }
+    }
+    uint8_t ok[FW_SONARS];
+    for (int j = 0; j < FW_SONARS; j++) ok[j] = s->hampel_accepted[j] && due;
+
+    float offset[2];
+    int valid = due && triangulate(p, s->hampel_last, ok, att, offset);
+    if (valid) {
+        s->fix[0] = offset[0] - p->bias_correction[0];
+        s->fix[1] = offset[1] - p->bias_correction[1];
+    }
+    float estimate[2];
+    if (p->estimator == 0) {
+        trig_t c = trig(att);
+        float accel[2];
+        body_to_earth_yz(&c, in->accel[0], in->accel[1], in->accel[2], &accel[0], &accel[1]);
+        kalman_step(p, s, s->fix, accel, valid, estimate);
+    } else {
+        estimate[0] = s->fix[0];
+        estimate[1] = s->fix[1];
+    }
+    s->estimate[0] = estimate[0];
+    s->estimate[1] = estimate[1];
+    out->measurement[0] = in->surge;
+    out->measurement[1] = estimate[0];
+    out->measurement[2] = estimate[1];
+    out->measurement[3] = att[1];
+    out->measurement[4] = att[2];
+    out->fix[0] = s->fix[0];
+    out->fix[1] = s->fix[1];
+    out->fix_valid = (uint8_t)valid;
+    for (int j = 0; j < FW_SONARS; j++) out->filtered[j] = s->hampel_last[j];
+    s->tick++;
+}
