@@ -206,7 +206,34 @@ def golden_run(vehicle, gains, scenario, key, setpoints, inj):
     return params, ctrl0, sens0, {k: np.asarray(v) for k, v in out.items()}
 
 
-def _header_values(params, ctrl0, sens0, sensors, pipe_radius, ticks):
+def initial_states(vehicle, gains, scenario, key):
+    """What the firmware starts from in a run of ``scenario``: controller, its first measurement, sensor state."""
+    from .controller import controller_init
+    from .plant import plant_init
+    from .sensors import perfect_measurement, sensors_init
+    from .simulate import controller_for
+
+    import jax
+
+    plant0 = plant_init(vehicle, scenario.eta0, scenario.nu0)
+    k0, _ = jax.random.split(key)
+    sens0 = sensors_init(scenario.sensors, plant0, scenario.pipe, k0)
+    params = controller_for(vehicle, gains, scenario)
+    meas0 = perfect_measurement(plant0)
+    return params, controller_init(params, meas0), meas0, sens0
+
+
+def firmware_header(vehicle, gains, scenario, seed, source):
+    """``jaxauv_gains.h`` for a scenario without the golden run (what ``jaxauv pil`` builds the image with)."""
+    import jax
+
+    check_supported(scenario)
+    params, ctrl0, meas0, sens0 = initial_states(vehicle, gains, scenario, jax.random.key(seed))
+    hv = _header_values(params, ctrl0, sens0, scenario.sensors, scenario.pipe.radius, 0, meas0)
+    return gains_header(hv, source)
+
+
+def _header_values(params, ctrl0, sens0, sensors, pipe_radius, ticks, measurement0=None):
     f32 = lambda x: np.asarray(x, np.float32).ravel()  # noqa: E731
     k = sensors.kalman
     att = sensors.attitude_filter
@@ -232,7 +259,9 @@ def _header_values(params, ctrl0, sens0, sensors, pipe_radius, ticks):
              est0_hampel_accepted=np.asarray(sens0.hampel.accepted, np.uint32),
              est0_kalman_mean=f32(sens0.kalman.mean), est0_kalman_cov=f32(sens0.kalman.cov),
              est0_attitude=f32(sens0.attitude), est0_fix=f32(sens0.fix), est0_estimate=f32(sens0.estimate),
-             est0_attitude0=f32(sens0.attitude0), est0_tick=int(sens0.tick))
+             est0_attitude0=f32(sens0.attitude0), est0_tick=int(sens0.tick),
+             range_lsb=f32(sensors.range_lsb),
+             measurement0=f32(np.zeros(5) if measurement0 is None else measurement0))
     return v
 
 
@@ -291,6 +320,19 @@ def gains_header(header: dict, source: str) -> str:
         f"    .bias_correction = {_c_list(h['bias_correction'])}, .kalman_q = {_c_list(h['kalman_q'])}, \\",
         f"    .kalman_r = {_c_list(h['kalman_r'])}, .kalman_period = {_c_float(h['kalman_period'][0])}, \\",
         f"    .sonar_every = {h['sonar_every']}u }}",
+        "",
+        "/* est_start_t initialiser: the declared start of the run (estimator.h) */",
+        "#define JAXAUV_EST_START { \\",
+        f"    .position = {_c_list(np.asarray(h['est0_kalman_mean']).reshape(2, 2)[:, 0])}, \\",
+        f"    .velocity = {_c_list(np.asarray(h['est0_kalman_mean']).reshape(2, 2)[:, 1])}, \\",
+        f"    .attitude = {_c_list(h['est0_attitude0'])}, .ranges = {_c_list(h['est0_hampel_last'])}, \\",
+        f"    .position_std = {_c_float(0.01)}, .velocity_std = {_c_float(0.01)} }}",
+        "",
+        "/* the first measurement: the controller's derivative filter starts at its negative */",
+        f"#define JAXAUV_MEASUREMENT0 {_c_list(h['measurement0'])}",
+        "",
+        "/* sonar range resolution [m]: SENSORS carries whole LSBs (millimetres) */",
+        f"#define JAXAUV_RANGE_LSB {_c_float(h['range_lsb'][0])}",
         "", "#endif", ""]
     return "\n".join(lines)
 
@@ -302,7 +344,8 @@ def export(vehicle, gains, scenario, seed, ticks, source):
     check_supported(scenario)
     setpoints, inj = golden_schedule(scenario, ticks)
     params, ctrl0, sens0, rec = golden_run(vehicle, gains, scenario, jax.random.key(seed), setpoints, inj)
-    hv = _header_values(params, ctrl0, sens0, scenario.sensors, scenario.pipe.radius, ticks)
+    meas0 = initial_states(vehicle, gains, scenario, jax.random.key(seed))[2]
+    hv = _header_values(params, ctrl0, sens0, scenario.sensors, scenario.pipe.radius, ticks, meas0)
     flows = rec["ctl_flows"]
     if not np.all(np.isfinite(flows)):
         raise ValueError("golden run produced non-finite pump flows; nothing written")

@@ -2,29 +2,52 @@
 #   make test-golden GOLDEN=DIR     replay DIR/golden.bin on the host build
 #   make m3                         board image for mps2-an385, prints text/data/bss
 #   make m3-golden GOLDEN=DIR       replay DIR/golden.bin on the M3 build under QEMU
+#   make m3-bench GOLDEN=DIR        instructions per control step on the M3 build (QEMU -icount)
+# GAINS_DIR=DIR builds the board image with DIR/jaxauv_gains.h (jaxauv export-c) instead of generated/
 CC ?= cc
 ARM_CC ?= arm-none-eabi-gcc
 ARM_SIZE ?= arm-none-eabi-size
 QEMU ?= qemu-system-arm
 BUILD ?= build
+GAINS_DIR ?= generated
 WARN = -std=c11 -Wall -Wextra -Werror -Wdouble-promotion -Wconversion -Wno-sign-conversion
 FPFLAGS = -ffp-contract=off -fno-math-errno -fno-fast-math
-CFLAGS_HOST = $(WARN) $(FPFLAGS) -O2 -I. -Itest -Igenerated
+INC = -I$(GAINS_DIR) -I. -Iinclude -Itest
+CFLAGS_HOST = $(WARN) $(FPFLAGS) -O2 $(INC)
 M3_FLAGS = -mcpu=cortex-m3 -mthumb -mfloat-abi=soft
 CFLAGS_M3 = $(WARN) $(FPFLAGS) $(M3_FLAGS) -Os -ffunction-sections -fdata-sections -ffreestanding \
-            -I. -Itest -Igenerated -Im3
+            $(INC) -Im3
 LDFLAGS_M3 = $(M3_FLAGS) -nostartfiles -specs=nano.specs -specs=nosys.specs -Wl,--gc-sections -Tm3/mps2_an385.ld
 
 CORE = fw_math.c pid.c controller.c estimator.c
 APP_SRC = $(CORE) failsafe.c gains_store.c protocol.c app.c
+BOARD_SRC = $(APP_SRC) m3/startup.c m3/board_mps2.c
+HEADERS = $(wildcard *.h include/*.h test/*.h m3/*.h) $(GAINS_DIR)/jaxauv_gains.h
 GOLDEN_SRC = $(CORE) test/golden_replay.c
 
-.PHONY: all host test-golden m3 m3-golden clean
+.PHONY: all host test-golden m3 m3-golden m3-bench clean
 all: host
+
+$(BUILD)/m3/jaxauv_mps2.elf: $(BOARD_SRC) m3/mps2_an385.ld $(HEADERS)
+	@mkdir -p $(dir $@)
+	$(ARM_CC) $(CFLAGS_M3) $(LDFLAGS_M3) -Wl,-Map=$(BUILD)/m3/jaxauv_mps2.map -o $@ $(BOARD_SRC) -lm
+
+# text/data/bss of the board image (flash = text + data, RAM = data + bss)
+m3: $(BUILD)/m3/jaxauv_mps2.elf
+	$(ARM_SIZE) $<
+
+$(BUILD)/m3/bench.elf: $(CORE) m3/bench.c m3/semihost.c m3/startup.c m3/mps2_an385.ld $(HEADERS)
+	@mkdir -p $(dir $@)
+	$(ARM_CC) $(CFLAGS_M3) $(LDFLAGS_M3) -o $@ $(CORE) m3/bench.c m3/semihost.c m3/startup.c -lm
+
+m3-bench: $(BUILD)/m3/bench.elf
+	@test -n "$(GOLDEN)" || { echo "make m3-bench GOLDEN=DIR (a jaxauv export-c directory)"; exit 2; }
+	timeout 300 $(QEMU) -M mps2-an385 -nographic -monitor none -serial none -icount shift=0 \
+	    -semihosting-config enable=on,target=native,arg=$(GOLDEN)/golden.bin -kernel $<
 
 host: $(BUILD)/host/golden_replay
 
-$(BUILD)/host/golden_replay: $(GOLDEN_SRC) test/golden_io_host.c $(wildcard *.h test/*.h)
+$(BUILD)/host/golden_replay: $(GOLDEN_SRC) test/golden_io_host.c $(HEADERS)
 	@mkdir -p $(dir $@)
 	$(CC) $(CFLAGS_HOST) -o $@ $(GOLDEN_SRC) test/golden_io_host.c -lm
 
@@ -32,7 +55,7 @@ test-golden: $(BUILD)/host/golden_replay
 	@test -n "$(GOLDEN)" || { echo "make test-golden GOLDEN=DIR (a jaxauv export-c directory)"; exit 2; }
 	$(BUILD)/host/golden_replay $(GOLDEN)/golden.bin
 
-$(BUILD)/m3/golden.elf: $(GOLDEN_SRC) m3/startup.c m3/semihost.c m3/mps2_an385.ld $(wildcard *.h test/*.h m3/*.h)
+$(BUILD)/m3/golden.elf: $(GOLDEN_SRC) m3/startup.c m3/semihost.c m3/mps2_an385.ld $(HEADERS)
 	@mkdir -p $(dir $@)
 	$(ARM_CC) $(CFLAGS_M3) $(LDFLAGS_M3) -o $@ $(GOLDEN_SRC) m3/startup.c m3/semihost.c -lm
 

@@ -11,6 +11,15 @@ void controller_init(const ctl_params_t *p, ctl_state_t *s, const float *measure
     pid_init(&p->pid, &s->pid, use ? d0 : 0);
     for (int i = 0; i < FW_AXES; i++) s->command[i] = 0.0f;
     s->faults = 0;
+    controller_refresh(p, s);
+}
+
+void controller_refresh(const ctl_params_t *p, ctl_state_t *s)
+{
+    for (int r = 0; r < FW_ROWS; r++)
+        for (int j = 0; j < FW_PUMPS; j++) s->table_sq[r][j] = p->table[r][j] * p->table[r][j];
+    s->q2 = p->max_flow * p->max_flow;
+    s->inv_q2 = 1.0f / s->q2;
 }
 
 void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, ctl_out_t *out)
@@ -39,27 +48,25 @@ void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, 
             s->command[i] = pout.u[i];
         }
     }
-    /* axis_flows_squared: rows picked by the command's sign, summed in Q^2 */
-    float flows_sq[FW_PUMPS];
-    float q2 = p->max_flow * p->max_flow;
-    for (int j = 0; j < FW_PUMPS; j++) {
-        float acc = 0.0f;
-        for (int i = 0; i < FW_AXES; i++) {
-            float c = s->command[i];
-            float h = c > 0.0f ? 1.0f : 0.0f;
-            float plus = p->table[2 * i][j], minus = p->table[2 * i + 1][j];
-            float row_sq = h * (plus * plus) + (1.0f - h) * (minus * minus);
-            float weight = p->actuation ? fw_absf(c) : c * c;
-            acc = acc + weight * row_sq;
-        }
-        flows_sq[j] = q2 * acc;
+    /* axis_flows_squared: rows picked by the command's sign, summed in Q^2 over the axes in order.
+     * JAX forms h plus^2 + (1 - h) minus^2 with h in {0, 1}, which is exactly the picked row, and
+     * adding a zero product to the non-negative sum changes nothing: so only the row's non-zero
+     * entries are added, in the same axis order (bit-exact, a fraction of the soft-float work). */
+    float acc[FW_PUMPS] = {0};
+    for (int i = 0; i < FW_AXES; i++) {
+        float c = s->command[i];
+        const float *row = s->table_sq[c > 0.0f ? 2 * i : 2 * i + 1];
+        float weight = p->actuation ? fw_absf(c) : c * c;
+        for (int j = 0; j < FW_PUMPS; j++)
+            if (fw_bits(row[j]) << 1) acc[j] = acc[j] + weight * row[j];
     }
+    float flows_sq[FW_PUMPS];
+    for (int j = 0; j < FW_PUMPS; j++) flows_sq[j] = s->q2 * acc[j];
     /* mix */
     if (p->mixer) {
         /* XLA divides by a broadcast scalar as a multiply by its reciprocal: so does this */
-        float inv_q2 = 1.0f / q2;
-        float load_max = flows_sq[0] * inv_q2;
-        for (int j = 1; j < FW_PUMPS; j++) load_max = fw_maxf(load_max, flows_sq[j] * inv_q2);
+        float load_max = flows_sq[0] * s->inv_q2;
+        for (int j = 1; j < FW_PUMPS; j++) load_max = fw_maxf(load_max, flows_sq[j] * s->inv_q2);
         float inv_peak = 1.0f / fw_maxf(load_max, 1.0f);
         for (int j = 0; j < FW_PUMPS; j++) flows_sq[j] = flows_sq[j] * inv_peak;
     }

@@ -21,6 +21,9 @@ typedef struct {
     pid_state_t pid;
     float command[FW_AXES]; /* last per-axis command [-] */
     int32_t faults;         /* samples with a non-finite error or flow (replaced) */
+    /* derived from the parameters by controller_init (soft float is dear on the M3) */
+    float table_sq[FW_ROWS][FW_PUMPS]; /* squared flow ratios */
+    float q2, inv_q2;                  /* Q_max^2 and its reciprocal */
 } ctl_state_t;
 
 typedef struct {
@@ -34,6 +37,8 @@ typedef struct {
 
 /* at rest; with derivative on measurement and measurement != NULL the filter starts at -measurement */
 void controller_init(const ctl_params_t *p, ctl_state_t *s, const float *measurement);
+/* recompute the derived parts of the state (controller_init does; call after changing p) */
+void controller_refresh(const ctl_params_t *p, ctl_state_t *s);
 void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, ctl_out_t *out);
 
 #endif

@@ -47,26 +47,35 @@ void est_init(const est_params_t *p, est_state_t *s, const est_start_t *st)
         s->attitude0[i] = st->attitude[i];
     }
     s->tick = 0;
+    est_refresh(p, s);
 }
 
-/* median of 7 (min/max are exact, so any sorting order gives the network's value) */
+void est_refresh(const est_params_t *p, est_state_t *s)
+{
+    for (int j = 0; j < FW_SONARS; j++) fw_sincos(p->angles[j], &s->beam_sin[j], &s->beam_cos[j]);
+    for (int i = 0; i < 2; i++) fw_sincos(s->attitude[i], &s->att_sin[i], &s->att_cos[i]);
+}
+
+/* median of 7 values >= +0 (window ranges pass the gate, deviations are absolute values).
+ * min/max are exact, so any sorting gives the network's value; non-negative floats order as their
+ * bit patterns, which the M3 compares without soft-float calls. */
 static float median7(const float v[FW_HAMPEL_WINDOW])
 {
-    float a[FW_HAMPEL_WINDOW];
+    uint32_t a[FW_HAMPEL_WINDOW];
     for (int i = 0; i < FW_HAMPEL_WINDOW; i++) {
-        float x = v[i];
+        uint32_t x = fw_bits(v[i]);
         int k = i;
         while (k > 0 && a[k - 1] > x) { a[k] = a[k - 1]; k--; }
         a[k] = x;
     }
-    return a[FW_HAMPEL_WINDOW / 2];
+    float m;
+    memcpy(&m, &a[FW_HAMPEL_WINDOW / 2], sizeof m);
+    return m;
 }
 
 static void attitude_step(const est_params_t *p, est_state_t *s, float att[3], const float rates[3])
 {
-    float s_phi, c_phi, s_th, c_th;
-    fw_sincos(s->attitude[0], &s_phi, &c_phi);
-    fw_sincos(s->attitude[1], &s_th, &c_th);
+    float s_phi = s->att_sin[0], c_phi = s->att_cos[0], s_th = s->att_sin[1], c_th = s->att_cos[1];
     float pr = rates[0], q = rates[1], r = rates[2];
     float lateral = q * s_phi + r * c_phi;
     if (fw_absf(c_th) < 0x1.0624dep-10f) c_th = c_th < 0.0f ? -0x1.0624dep-10f : 0x1.0624dep-10f;
@@ -80,22 +89,19 @@ static void attitude_step(const est_params_t *p, est_state_t *s, float att[3], c
 }
 
 /* triangulate, three beams: circumcentre of the wall points rotated into earth axes */
-static int triangulate(const est_params_t *p, const float ranges[FW_SONARS], const uint8_t ok[FW_SONARS],
-                       const float att[3], float offset[2])
+static int triangulate(const est_params_t *p, const est_state_t *s, const float ranges[FW_SONARS],
+                       const uint8_t ok[FW_SONARS], const trig_t *c, float offset[2])
 {
     int all_ok = 1;
     float py[FW_SONARS], pz[FW_SONARS];
-    trig_t c = trig(att);
     for (int j = 0; j < FW_SONARS; j++) {
         float x = ranges[j];
         int beam_ok = fw_isfinite(x) && x >= p->min_range && x <= p->max_range && ok[j];
         all_ok &= beam_ok;
         float r = beam_ok ? x : 1.0f;
-        float sa, ca;
-        fw_sincos(p->angles[j], &sa, &ca);
-        float by = p->mounts[3 * j + 1] + r * ca;
-        float bz = p->mounts[3 * j + 2] + r * (-sa);
-        body_to_earth_yz(&c, p->mounts[3 * j], by, bz, &py[j], &pz[j]);
+        float by = p->mounts[3 * j + 1] + r * s->beam_cos[j];
+        float bz = p->mounts[3 * j + 2] + r * (-s->beam_sin[j]);
+        body_to_earth_yz(c, p->mounts[3 * j], by, bz, &py[j], &pz[j]);
     }
     float b0 = py[1] - py[0], b1 = pz[1] - pz[0];
     float c0 = py[2] - py[0], c1 = pz[2] - pz[0];
@@ -179,15 +185,18 @@ void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out
     uint8_t ok[FW_SONARS];
     for (int j = 0; j < FW_SONARS; j++) ok[j] = s->hampel_accepted[j] && due;
 
+    /* one rotation for the triangulation and the acceleration; its roll and pitch are next step's filter input */
+    trig_t c = trig(att);
+    s->att_sin[0] = c.sf; s->att_cos[0] = c.cf;
+    s->att_sin[1] = c.st; s->att_cos[1] = c.ct;
     float offset[2];
-    int valid = due && triangulate(p, s->hampel_last, ok, att, offset);
+    int valid = due && triangulate(p, s, s->hampel_last, ok, &c, offset);
     if (valid) {
         s->fix[0] = offset[0] - p->bias_correction[0];
         s->fix[1] = offset[1] - p->bias_correction[1];
     }
     float estimate[2];
     if (p->estimator == 0) {
-        trig_t c = trig(att);
         float accel[2];
         body_to_earth_yz(&c, in->accel[0], in->accel[1], in->accel[2], &accel[0], &accel[1]);
         kalman_step(p, s, s->fix, accel, valid, estimate);

@@ -42,6 +42,10 @@ typedef struct {
     float estimate[2];          /* last estimate [m] */
     float attitude0[3];         /* attitude at the IMU reset, declared by the operator [rad] */
     uint32_t tick;
+    /* derived, recomputed by est_refresh (soft float is dear on the M3): the beam directions, and
+     * sin/cos of the attitude filter's roll and pitch, which the last step computed already */
+    float beam_sin[FW_SONARS], beam_cos[FW_SONARS];
+    float att_sin[2], att_cos[2];
 } est_state_t;
 
 /* what est_init starts from: the declared start */
@@ -71,6 +75,8 @@ typedef struct {
 } est_out_t;
 
 void est_init(const est_params_t *p, est_state_t *s, const est_start_t *start);
+/* recompute the derived parts of the state (est_init does; call after setting the state by hand) */
+void est_refresh(const est_params_t *p, est_state_t *s);
 void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out_t *out);
 
 #endif

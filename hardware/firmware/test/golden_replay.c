@@ -114,6 +114,7 @@ int golden_main(void)
     memcpy(cs.pid.filter, h.ctl0_filter, sizeof cs.pid.filter);
     memcpy(cs.command, h.ctl0_command, sizeof cs.command);
     cs.faults = h.ctl0_faults;
+    controller_refresh(&cp, &cs);
 
     est_state_t es;
     memcpy(es.hampel_values, h.est0_hampel_values, sizeof es.hampel_values);
@@ -126,6 +127,7 @@ int golden_main(void)
     memcpy(es.estimate, h.est0_estimate, sizeof es.estimate);
     memcpy(es.attitude0, h.est0_attitude0, sizeof es.attitude0);
     es.tick = h.est0_tick;
+    est_refresh(&ep, &es);
 
     tally_t est = {0, 0, -1}, ctl = {0, 0, -1};
     uint32_t all_bad = 0;
