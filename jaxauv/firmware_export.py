@@ -406,4 +406,17 @@ def register(sub):
     s.add_argument("--scenario", help="scenario TOML (default: built-in Table IV set 1)")
     s.add_argument("--ticks", type=int, help=f"control ticks in the golden run (default and minimum {MIN_TICKS})")
     s.add_argument("--out", required=True, help="output directory")
-    return {"export-c": cmd_export_c}
+    s = sub.add_parser("pil", help="processor in the loop: the firmware under QEMU against the simulated plant")
+    s.add_argument("--scenario", help="scenario TOML (default: built-in Table IV set 1)")
+    s.add_argument("--gains", help="gains JSON, 'paper' or 'recommended' (default)")
+    s.add_argument("--duration", type=float, help="seconds to run (default: the scenario's)")
+    s.add_argument("--failsafe", action="store_true", help="then stop the setpoint stream and time the failsafe")
+    s.add_argument("--out", required=True, help="output directory")
+    return {"export-c": cmd_export_c, "pil": _cmd_pil}
+
+
+def _cmd_pil(args):
+    # imported here: the link code (and its cobs dependency) only when pil runs
+    from .hil.pil import cmd_pil
+
+    return cmd_pil(args)

@@ -139,6 +139,8 @@ static void control_step(const est_in_t *in)
     uint8_t p[JAXAUV_MSG_ACTUATORS_LEN];
     jaxauv_actuators_pack(&a, p);
     send(JAXAUV_MSG_ACTUATORS_ID, p, sizeof p);
+    /* processor in the loop: the period is the host's frame, so is the heartbeat (Due clock) */
+    if (host_sensors) send_heartbeat();
 }
 
 static void est_input_from_sensors(const jaxauv_sensors_t *m, est_in_t *in)
