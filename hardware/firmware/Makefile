@@ -25,7 +25,7 @@ BOARD_SRC = $(APP_SRC) m3/startup.c m3/board_mps2.c
 HEADERS = $(wildcard *.h include/*.h test/*.h m3/*.h) $(GAINS_DIR)/jaxauv_gains.h
 GOLDEN_SRC = $(CORE) test/golden_replay.c
 
-.PHONY: all host test-golden m3 m3-golden m3-bench clean
+.PHONY: all host unit test-golden m3 m3-golden m3-bench clean
 all: host
 
 $(BUILD)/m3/jaxauv_mps2.elf: $(BOARD_SRC) m3/mps2_an385.ld $(HEADERS)
@@ -42,14 +42,22 @@ $(BUILD)/m3/bench.elf: $(CORE) m3/bench.c m3/semihost.c m3/startup.c m3/mps2_an3
 
 m3-bench: $(BUILD)/m3/bench.elf
 	@test -n "$(GOLDEN)" || { echo "make m3-bench GOLDEN=DIR (a jaxauv export-c directory)"; exit 2; }
+	@# semihosting writes to QEMU's stderr: to stdout here, like the host build
 	timeout 300 $(QEMU) -M mps2-an385 -nographic -monitor none -serial none -icount shift=0 \
-	    -semihosting-config enable=on,target=native,arg=$(GOLDEN)/golden.bin -kernel $<
+	    -semihosting-config enable=on,target=native,arg=$(GOLDEN)/golden.bin -kernel $< 2>&1
 
 host: $(BUILD)/host/golden_replay
 
 $(BUILD)/host/golden_replay: $(GOLDEN_SRC) test/golden_io_host.c $(HEADERS)
 	@mkdir -p $(dir $@)
 	$(CC) $(CFLAGS_HOST) -o $@ $(GOLDEN_SRC) test/golden_io_host.c -lm
+
+$(BUILD)/host/unit_tests: $(APP_SRC:app.c=) test/unit_tests.c $(HEADERS)
+	@mkdir -p $(dir $@)
+	$(CC) $(CFLAGS_HOST) -o $@ $(CORE) failsafe.c gains_store.c protocol.c test/unit_tests.c -lm
+
+unit: $(BUILD)/host/unit_tests
+	$(BUILD)/host/unit_tests
 
 test-golden: $(BUILD)/host/golden_replay
 	@test -n "$(GOLDEN)" || { echo "make test-golden GOLDEN=DIR (a jaxauv export-c directory)"; exit 2; }
@@ -61,8 +69,9 @@ $(BUILD)/m3/golden.elf: $(GOLDEN_SRC) m3/startup.c m3/semihost.c m3/mps2_an385.l
 
 m3-golden: $(BUILD)/m3/golden.elf
 	@test -n "$(GOLDEN)" || { echo "make m3-golden GOLDEN=DIR (a jaxauv export-c directory)"; exit 2; }
+	@# semihosting writes to QEMU's stderr: to stdout here, like the host build
 	timeout 300 $(QEMU) -M mps2-an385 -nographic -monitor none -serial none \
-	    -semihosting-config enable=on,target=native,arg=$(GOLDEN)/golden.bin -kernel $<
+	    -semihosting-config enable=on,target=native,arg=$(GOLDEN)/golden.bin -kernel $< 2>&1
 
 clean:
 	rm -rf $(BUILD)

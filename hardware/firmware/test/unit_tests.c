@@ -1,0 +1,138 @@
+/* Host unit tests of the failsafe, the gains store and the framing (make unit).
+ * Prints "unit: N checks, F failed" and, for the Python side to decode, one ACTUATORS frame as hex. */
+#include <stdio.h>
+#include <string.h>
+
+#include "controller.h"
+#include "failsafe.h"
+#include "gains_store.h"
+#include "protocol.h"
+
+static int checks, failed;
+#define CHECK(cond)                                                              \
+    do {                                                                         \
+        checks++;                                                                \
+        if (!(cond)) { failed++; printf("FAILED %s:%d: %s\n", __FILE__, __LINE__, #cond); } \
+    } while (0)
+
+static fs_out_t fs(const fs_params_t *p, fs_state_t *s, uint32_t now, uint8_t ev, uint16_t seq)
+{
+    fs_in_t in = {now, ev, JAXAUV_MODE_ONBOARD, seq};
+    fs_out_t out;
+    fs_step(p, s, &in, &out);
+    return out;
+}
+
+static void test_failsafe(void)
+{
+    fs_params_t p = {300u};
+    fs_state_t s;
+    fs_init(&p, &s);
+    CHECK(s.state == JAXAUV_STATE_DISARMED && s.cause == JAXAUV_CAUSE_BOOT);
+    CHECK(!fs(&p, &s, 10, FS_EVENT_STREAM, 1).pumps_enabled); /* a stream without ARM does nothing */
+    CHECK(!fs(&p, &s, 20, FS_EVENT_ARM, 0).pumps_enabled);    /* armed, but no stream yet */
+    fs_out_t o = fs(&p, &s, 30, FS_EVENT_STREAM, 7);
+    CHECK(o.pumps_enabled && o.fresh);
+    CHECK(!fs(&p, &s, 40, FS_EVENT_STREAM, 7).fresh);        /* repeated seq: ignored */
+    CHECK(!fs(&p, &s, 50, FS_EVENT_STREAM, 6).fresh);        /* older seq: ignored */
+    CHECK(fs(&p, &s, 60, FS_EVENT_STREAM, 8).fresh);
+    CHECK(fs(&p, &s, 359, FS_EVENT_NONE, 0).pumps_enabled);  /* 299 ms after the last fresh one */
+    o = fs(&p, &s, 360, FS_EVENT_NONE, 0);                    /* 300 ms: off */
+    CHECK(!o.pumps_enabled && o.changed && s.state == JAXAUV_STATE_FAILSAFE
+          && s.cause == JAXAUV_CAUSE_COMMAND_TIMEOUT);
+    CHECK(!fs(&p, &s, 370, FS_EVENT_STREAM, 9).pumps_enabled); /* latched: the stream alone does not re-enable */
+    CHECK(!fs(&p, &s, 380, FS_EVENT_ARM, 0).pumps_enabled);
+    CHECK(fs(&p, &s, 390, FS_EVENT_STREAM, 3).pumps_enabled);  /* ARM then a fresh stream (any first seq) */
+    CHECK(fs(&p, &s, 400, FS_EVENT_STREAM, 2).pumps_enabled && !fs(&p, &s, 401, FS_EVENT_STREAM, 2).fresh);
+    CHECK(fs(&p, &s, 402, FS_EVENT_STREAM, (uint16_t)(3 + 40000)).fresh == 0); /* more than half a turn ahead */
+    CHECK(!fs(&p, &s, 410, FS_EVENT_DISARM, 0).pumps_enabled && s.cause == JAXAUV_CAUSE_DISARM);
+    /* seq wraps round 65535 -> 0 */
+    fs(&p, &s, 500, FS_EVENT_ARM, 0);
+    CHECK(fs(&p, &s, 510, FS_EVENT_STREAM, 65535).fresh && fs(&p, &s, 520, FS_EVENT_STREAM, 0).fresh);
+    /* ARM without a stream times out too */
+    fs(&p, &s, 1000, FS_EVENT_ARM, 0);
+    CHECK(fs(&p, &s, 1300, FS_EVENT_NONE, 0).changed && s.state == JAXAUV_STATE_FAILSAFE);
+}
+
+static void test_gains_store(void)
+{
+    gs_params_t p;
+    memset(&p, 0, sizeof p);
+    for (int i = 0; i < 5; i++) { p.defaults.P[i] = 1.0f; p.defaults.N[i] = 10.0f; }
+    p.defaults.period_s = 0.1f;
+    p.defaults.output_limit = 1.0f;
+    p.defaults.options = 31;
+    gs_state_t s;
+    gs_init(&p, &s, NULL);
+    CHECK(!s.saved && s.gains.P[0] == 1.0f && s.crc == gs_crc(&p.defaults));
+    s.gains.P[2] = 3.5f;
+    s.crc = gs_crc(&s.gains);
+    uint8_t block[GS_BLOCK_SIZE];
+    gs_encode(&s, block);
+    gs_state_t t;
+    gs_init(&p, &t, block);
+    CHECK(t.saved && t.gains.P[2] == 3.5f && t.crc == s.crc);
+    block[10] ^= 0x01; /* one flipped bit: the compiled-in defaults */
+    gs_init(&p, &t, block);
+    CHECK(!t.saved && t.gains.P[2] == 1.0f);
+    jaxauv_gains_set_t g = p.defaults;
+    CHECK(gs_valid(&g));
+    g.N[4] = 25.0f; /* N Ts = 2.5: unstable derivative filter */
+    CHECK(!gs_valid(&g));
+    g = p.defaults;
+    g.period_s = 0.0f;
+    CHECK(!gs_valid(&g));
+    ctl_params_t c;
+    memset(&c, 0, sizeof c);
+    gs_apply(&p.defaults, &c);
+    jaxauv_gains_set_t back;
+    gs_from_params(&c, &back);
+    CHECK(gs_crc(&back) == gs_crc(&p.defaults));
+}
+
+static void test_framing(void)
+{
+    proto_params_t pp = {JAXAUV_PROTOCOL_VERSION};
+    proto_state_t rx;
+    proto_init(&pp, &rx);
+    jaxauv_setpoint_t sp = {0, {0.1f, 0.0f, -0.2f, 0.3f, 0.0f}};
+    uint8_t payload[JAXAUV_MSG_SETPOINT_LEN], out[JAXAUV_MAX_ENCODED];
+    jaxauv_setpoint_pack(&sp, payload);
+    size_t n = proto_encode(JAXAUV_MSG_SETPOINT_ID, 513, payload, sizeof payload, out);
+    CHECK(n > sizeof payload && out[n - 1] == 0);
+    for (size_t i = 0; i + 1 < n; i++) CHECK(out[i] != 0);
+    proto_frame_t f;
+    int got = 0;
+    for (size_t i = 0; i < n; i++) got += proto_step(&pp, &rx, &out[i], &f);
+    CHECK(got == 1 && f.msg_id == JAXAUV_MSG_SETPOINT_ID && f.seq == 513 && rx.accepted == 1);
+    jaxauv_setpoint_t back;
+    jaxauv_setpoint_unpack(f.payload, f.seq, &back);
+    CHECK(back.setpoint[2] == -0.2f);
+    out[3] ^= 0x40; /* a corrupted byte: the CRC refuses it */
+    got = 0;
+    for (size_t i = 0; i < n; i++) got += proto_step(&pp, &rx, &out[i], &f);
+    CHECK(got == 0 && rx.rejected == 1);
+    uint8_t junk[300];
+    memset(junk, 0x55, sizeof junk); /* longer than any frame, then a delimiter */
+    for (size_t i = 0; i < sizeof junk; i++) CHECK(proto_step(&pp, &rx, &junk[i], &f) == 0);
+    uint8_t zero = 0;
+    CHECK(proto_step(&pp, &rx, &zero, &f) == 0 && rx.rejected == 2);
+}
+
+int main(void)
+{
+    test_failsafe();
+    test_gains_store();
+    test_framing();
+    printf("unit: %d checks, %d failed\n", checks, failed);
+    /* a frame for the Python decoder: ACTUATORS seq 77 */
+    jaxauv_actuators_t a = {0, 1, JAXAUV_STATE_ARMED, {0.0f, 0.25f, 0.5f, 1.0f, 0.0f, 0.125f, 0.75f},
+                            {0.5f, -0.25f, 0.125f, 0.0625f, -3.0f}, 3};
+    uint8_t p[JAXAUV_MSG_ACTUATORS_LEN], out[JAXAUV_MAX_ENCODED];
+    jaxauv_actuators_pack(&a, p);
+    size_t n = proto_encode(JAXAUV_MSG_ACTUATORS_ID, 77, p, sizeof p, out);
+    printf("frame:");
+    for (size_t i = 0; i < n; i++) printf("%02x", out[i]);
+    printf("\n");
+    return failed != 0;
+}

@@ -1,0 +1,284 @@
+"""The firmware: the C estimator and controller against the JAX ones (golden vectors), on the host and on
+the Cortex-M3 under QEMU; the M3 image's size; processor in the loop against ``simulate``; the failsafe
+under QEMU.  Each test skips, naming the tool, when the toolchain is missing."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+FW = ROOT / "hardware" / "firmware"
+EXACT = {"XLA_FLAGS": "--xla_backend_optimization_level=0"}
+GOLDEN_LINE = re.compile(r"golden: (\d+) ticks, (\d+) mismatches, max ULP (\d+)")
+
+
+def need(*tools):
+    missing = [t for t in tools if shutil.which(t) is None]
+    if missing:
+        pytest.skip(f"needs {', '.join(missing)} (not installed; .ci/run installs gcc-arm-none-eabi, "
+                    f"libnewlib-arm-none-eabi, qemu-system-arm)")
+
+
+def cli(*args, env=None, timeout=600):
+    return subprocess.run([sys.executable, "-m", "jaxauv.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT), **(env or {})))
+
+
+def make(*args, timeout=300):
+    return subprocess.run(["make", "-s", "-C", str(FW), *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="session")
+def build_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("fwbuild")
+
+
+@pytest.fixture(scope="session")
+def golden(tmp_path_factory):
+    """One export-c run (the default scenario and gains, 2000 ticks), shared by the tests."""
+    out = tmp_path_factory.mktemp("golden")
+    r = cli("export-c", "--out", str(out), env=EXACT)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def _golden_result(text):
+    m = GOLDEN_LINE.search(text)
+    assert m, text
+    return tuple(int(x) for x in m.groups())
+
+
+# ------------------------------------------------------------------------------ Python side, no tools
+
+def test_estimator_split_is_sensors_step(vehicle32):
+    """raw_readings + estimator_step (the wire cut the firmware sits behind) is sensors_step, to the bit."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxauv import io
+    from jaxauv.firmware import estimator_step, raw_readings
+    from jaxauv.plant import plant_init
+    from jaxauv.sensors import draw_noise, sensors_init, sensors_step
+
+    _, scen = io.load_scenario(resources.files("jaxauv") / "data" / "table4_set1.toml")
+    sens = scen.sensors
+    plant = plant_init(vehicle32, jnp.array([0, 0.05, -0.03, 0.02, 0.1, 3.1]), jnp.array([0.1, 0, 0, 0, 0, 0.2]))
+    noise = draw_noise(sens, jax.random.key(3), (20,))
+
+    def whole(st, n):
+        return sensors_step(sens, st, (plant, scen.pipe), noise=n)
+
+    def split(st, n):
+        st, raw = raw_readings(sens, st, plant, scen.pipe, n)
+        return estimator_step(sens, scen.pipe.radius, st, raw)
+
+    def run(step):
+        st, out = sensors_init(sens, plant, scen.pipe, jax.random.key(0)), []
+        for k in range(20):
+            st, (m, info) = step(st, jax.tree.map(lambda x: x[k], noise))
+            out.append(np.concatenate([np.asarray(m), np.asarray(info.fix), [float(info.fix_valid)]]))
+        return np.stack(out)
+
+    a, b = run(jax.jit(whole)), run(jax.jit(split))
+    assert np.array_equal(a, b)
+    assert np.ptp(a[:, 4]) > 6.0 and np.all(np.abs(a[:, 4]) > 2.9)  # the heading crosses +-pi: the wraps run
+
+
+def test_golden_layout_is_the_c_header():
+    """tests and C read the same file: the C structs list the Python fields in order, with their types."""
+    from jaxauv.firmware_export import HEADER, RECORD
+
+    text = (FW / "test" / "golden.h").read_text()
+    ctype = {"f": "float", "u": "uint32_t", "i": "int32_t"}
+    for name, fields in (("golden_header_t", HEADER), ("golden_record_t", RECORD)):
+        body = re.search(r"typedef struct \{([^}]*)\} " + name, text).group(1)
+        got = re.findall(r"(\w+) (\w+)(?:\[(\d+)\])?;", body)
+        assert got == [(ctype[k], n, str(c) if c > 1 else "") for n, c, k in fields]
+
+
+def test_export_c_refuses_what_the_firmware_lacks(tmp_path, monkeypatch, capsys):
+    from jaxauv.cli import main
+
+    monkeypatch.setenv("XLA_FLAGS", EXACT["XLA_FLAGS"])  # no fresh interpreter: it fails before computing
+    src = (resources.files("jaxauv") / "data" / "table4_set1.toml").read_text()
+    bad = tmp_path / "smooth.toml"
+    bad.write_text(src.replace('logic = "hard"', 'logic = "smooth"'))
+    assert main(["export-c", "--scenario", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "smooth.toml" in err and "logic" in err and len(err.strip().splitlines()) == 1
+    assert main(["export-c", "--ticks", "10", "--out", str(tmp_path / "o")]) == 2
+    assert "--ticks" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_golden_run_reaches_every_branch(golden):
+    """The vectors exercise saturation, the yaw wrap, lost fixes and non-finite inputs (else 0 mismatches says little)."""
+    from jaxauv.firmware_export import HEADER, RECORD, _dtype
+
+    s = json.loads((golden / "golden.json").read_text())
+    assert s["ticks"] >= 2000 and s["xla_flags"]
+    blob = (golden / "golden.bin").read_bytes()
+    hd = _dtype(HEADER)
+    rec = np.frombuffer(blob[hd.itemsize:], _dtype(RECORD))
+    assert len(rec) == s["ticks"]
+    cmd, integ = rec["ctl_command"], rec["ctl_integrator"]
+    saturated = np.abs(cmd) >= 1.0
+    assert saturated.sum() > 500
+    # anti-windup: on some saturated ticks an integrator with a non-zero gain is frozen
+    frozen = saturated[1:] & (np.diff(integ, axis=0) == 0) & (np.arange(5) != 2)
+    assert frozen.sum() > 20
+    assert s["yaw_wrap_crossings"] >= 4 and s["fix_invalid_ticks"] > 100
+    assert s["faults"] == s["nonfinite_controller_inputs"] > 10
+    assert not np.all(np.isfinite(rec["raw_ranges"])) and np.any(rec["raw_attitude"][:, 2] > np.pi)
+    assert np.all(np.isfinite(rec["ctl_flows"])) and np.all(rec["ctl_flows"] >= 0)
+
+
+def test_committed_gains_header_is_current(golden):
+    """hardware/firmware/generated/jaxauv_gains.h is what export-c writes for the defaults (regenerate if not)."""
+    committed = (FW / "generated" / "jaxauv_gains.h").read_text()
+    assert committed == (golden / "jaxauv_gains.h").read_text(), \
+        "stale: jaxauv export-c --out DIR, then copy DIR/jaxauv_gains.h to hardware/firmware/generated/"
+
+
+# ------------------------------------------------------------------------------ host C
+
+def test_c_units(build_dir):
+    need("make", "cc")
+    r = make(f"BUILD={build_dir}", "unit")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert re.search(r"unit: (\d+) checks, 0 failed", r.stdout)
+    # the C encoder's frame decodes in the Python codec
+    from jaxauv.hil import protocol as P
+
+    frame = bytes.fromhex(re.search(r"frame:([0-9a-f]+)", r.stdout).group(1))
+    dec = P.Decoder()
+    (msg,) = dec.feed(frame)
+    assert isinstance(msg, P.Actuators) and msg.seq == 77 and msg.armed and msg.faults == 3
+    assert msg.duty == (0.0, 0.25, 0.5, 1.0, 0.0, 0.125, 0.75) and msg.measurement[4] == -3.0
+
+
+def test_host_golden_bit_exact(golden, build_dir):
+    need("make", "cc")
+    r = make(f"BUILD={build_dir}", "test-golden", f"GOLDEN={golden}")
+    print(r.stdout)
+    assert _golden_result(r.stdout) == (2000, 0, 0), r.stdout + r.stderr
+    assert r.returncode == 0
+
+
+def test_host_golden_sees_a_one_ulp_change(golden, build_dir, tmp_path):
+    """The replay is not blind: one flow of one tick moved by one ULP is a mismatch of 1 ULP."""
+    need("make", "cc")
+    from jaxauv.firmware_export import HEADER, RECORD, _dtype
+
+    blob = bytearray((golden / "golden.bin").read_bytes())
+    hd, rd = _dtype(HEADER), _dtype(RECORD)
+    flows = np.frombuffer(bytes(blob[hd.itemsize:]), rd)["ctl_flows"]
+    k, j = np.argwhere(flows[1000:] > 0)[0] + (1000, 0)
+    off = hd.itemsize + k * rd.itemsize + rd.fields["ctl_flows"][1] + 4 * j
+    v = np.frombuffer(bytes(blob[off:off + 4]), "<f4")[0]
+    assert v == flows[k, j] > 0
+    blob[off:off + 4] = np.nextafter(v, np.float32(1.0)).astype("<f4").tobytes()
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "golden.bin").write_bytes(bytes(blob))
+    r = make(f"BUILD={build_dir}", "test-golden", f"GOLDEN={bad}")
+    assert r.returncode != 0 and _golden_result(r.stdout) == (2000, 1, 1)
+
+
+# ------------------------------------------------------------------------------ Cortex-M3
+
+def test_m3_image_fits(build_dir):
+    need("make", "arm-none-eabi-gcc")
+    r = make(f"BUILD={build_dir}", "m3")
+    assert r.returncode == 0, r.stdout + r.stderr
+    text, data, bss = (int(x) for x in r.stdout.strip().splitlines()[-1].split()[:3])
+    print(f"m3 image: text {text} B, data {data} B, bss {bss} B")
+    assert text + data <= 64 * 1024  # flash target
+    assert data + bss <= 96 * 1024   # the Due's SRAM
+    assert text > 4000  # the core is in it, not stubbed out
+
+
+def test_m3_golden_under_qemu(golden, build_dir):
+    need("make", "arm-none-eabi-gcc", "qemu-system-arm")
+    r = make(f"BUILD={build_dir}", "m3-golden", f"GOLDEN={golden}")
+    print(r.stdout)
+    assert _golden_result(r.stdout) == (2000, 0, 0), r.stdout + r.stderr
+
+
+def test_m3_instructions_per_step(golden, build_dir):
+    """Instructions per estimator + controller step on the M3 (QEMU -icount); a regression bound, printed."""
+    need("make", "arm-none-eabi-gcc", "qemu-system-arm")
+    r = make(f"BUILD={build_dir}", "m3-bench", f"GOLDEN={golden}")
+    m = re.search(r"estimator (\d+)/(\d+), controller (\d+)/(\d+), both (\d+)/(\d+)", r.stdout)
+    assert m, r.stdout + r.stderr
+    est, _, ctl, _, both, worst = (int(x) for x in m.groups())
+    print(r.stdout.strip(), f"-> {both / 84:.0f} us at 84 MHz and 1 cycle per instruction")
+    assert est > 2000 and ctl > 2000 and abs(both - est - ctl) <= 40
+    assert worst < 60000
+
+
+# ------------------------------------------------------------------------------ processor in the loop
+
+@pytest.fixture(scope="session")
+def pil_run(tmp_path_factory):
+    """30 s of the default scenario with the firmware in the loop, then the failsafe check; and simulate."""
+    need("make", "arm-none-eabi-gcc", "qemu-system-arm")
+    out = tmp_path_factory.mktemp("pil")
+    scen = out / "s30.toml"
+    src = (resources.files("jaxauv") / "data" / "table4_set1.toml").read_text()
+    scen.write_text(src.replace("duration_s = 60.0", "duration_s = 30.0"))
+    env = dict(os.environ, PYTHONPATH=str(ROOT), **EXACT)
+    runs = [subprocess.Popen([sys.executable, "-m", "jaxauv.cli", *args], cwd=ROOT, env=env, text=True,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            for args in (("pil", "--duration", "30", "--failsafe", "--out", str(out / "pil")),
+                         ("simulate", "--scenario", str(scen), "--out", str(out / "sim")))]
+    try:
+        for p in runs:  # side by side: the two cores
+            _, err = p.communicate(timeout=600)
+            assert p.returncode == 0, err[-3000:]
+    finally:
+        for p in runs:  # the pil run owns a QEMU: never leave it behind
+            if p.poll() is None:
+                p.kill()
+                p.wait(timeout=30)
+    return out
+
+
+def test_pil_equals_simulate(pil_run):
+    from jaxauv import io
+
+    pil = io.read_trajectory_csv(pil_run / "pil" / "trajectory.csv")
+    sim = io.read_trajectory_csv(pil_run / "sim" / "trajectory.csv")
+    assert len(pil["t_s"]) == len(sim["t_s"]) == 300
+    dpos = max(np.max(np.abs(pil[c] - sim[c])) for c in ("x_m", "y_m", "z_m"))
+    dang = max(np.max(np.abs(pil[c] - sim[c])) for c in ("roll_deg", "pitch_deg", "yaw_deg"))
+    stats = json.loads((pil_run / "pil" / "pil.json").read_text())
+    print(f"pil vs simulate over 30 s: {dpos:.3g} m, {dang:.3g} deg; {stats}")
+    assert dpos <= 1e-4 and dang <= 1e-3
+    assert np.ptp(sim["y_m"]) > 0.05  # the vehicle moved: the comparison is of a real manoeuvre
+    assert stats["firmware_vs_jax_measurement_max_abs"] == 0.0  # onboard estimate: the JAX one, to the bit
+    pm = json.loads((pil_run / "pil" / "metrics.json").read_text())
+    sm = json.loads((pil_run / "sim" / "metrics.json").read_text())
+    for axis in ("sway", "heave", "pitch", "yaw"):
+        for k in ("rise_time_s", "overshoot_pct"):
+            if sm[axis] and sm[axis][k] is not None:
+                assert pm[axis][k] == pytest.approx(sm[axis][k], rel=1e-3, abs=1e-3)
+
+
+def test_failsafe_under_qemu(pil_run):
+    """Stream stopped: pumps off within 300 ms of the firmware's clock, latched until ARM."""
+    fs = json.loads((pil_run / "pil" / "pil.json").read_text())["failsafe"]
+    print(fs)
+    assert fs["tripped"] and fs["latency_ms"] <= 300
+    assert fs["latency_ms"] >= 250  # it waits the timeout out: no trip on a live stream
+    assert fs["pumps_off_after_trip"] and fs["latched_with_stream_back"] and fs["rearmed_by_arm"]
