@@ -69,6 +69,8 @@ class Qemu:
         self._log = open(self.log_path, "wb")
         cmd = ["qemu-system-arm", "-M", "mps2-an385", "-display", "none", "-monitor", "none",
                "-serial", f"unix:{self.sock_path},server=on,wait=on", "-kernel", elf]
+        if shutil.which("setpriv"):  # Linux: QEMU gets SIGKILL when this process dies, however it dies
+            cmd = ["setpriv", "--pdeathsig", "KILL", *cmd]
         self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         self.sock = None
         try:
