@@ -224,7 +224,7 @@ def test_m3_instructions_per_step(golden, build_dir):
     est, _, ctl, _, both, worst = (int(x) for x in m.groups())
     print(r.stdout.strip(), f"-> {both / 84:.0f} us at 84 MHz and 1 cycle per instruction")
     assert est > 2000 and ctl > 2000 and abs(both - est - ctl) <= 40
-    assert worst < 60000
+    assert worst < 30000  # 26k measured: a regression bound
 
 
 # ------------------------------------------------------------------------------ processor in the loop

@@ -25,7 +25,7 @@ BOARD_SRC = $(APP_SRC) m3/startup.c m3/board_mps2.c
 HEADERS = $(wildcard *.h include/*.h test/*.h m3/*.h) $(GAINS_DIR)/jaxauv_gains.h
 GOLDEN_SRC = $(CORE) test/golden_replay.c
 
-.PHONY: all host unit test-golden m3 m3-golden m3-bench clean
+.PHONY: all host unit test-golden m3 m3-golden m3-bench arduino-src clean
 all: host
 
 $(BUILD)/m3/jaxauv_mps2.elf: $(BOARD_SRC) m3/mps2_an385.ld $(HEADERS)
@@ -73,5 +73,12 @@ m3-golden: $(BUILD)/m3/golden.elf
 	timeout 300 $(QEMU) -M mps2-an385 -nographic -monitor none -serial none \
 	    -semihosting-config enable=on,target=native,arg=$(GOLDEN)/golden.bin -kernel $< 2>&1
 
+# the core's sources beside the Arduino sketch (arduino-cli compiles a sketch's src/ folder)
+ARDUINO_SRC = arduino/jaxauv_due/src
+arduino-src:
+	@mkdir -p $(ARDUINO_SRC)
+	cp $(APP_SRC) fw_math.h pid.h controller.h estimator.h failsafe.h gains_store.h protocol.h hal.h app.h \
+	    include/jaxauv_protocol.h $(GAINS_DIR)/jaxauv_gains.h $(ARDUINO_SRC)/
+
 clean:
-	rm -rf $(BUILD)
+	rm -rf $(BUILD) $(ARDUINO_SRC)

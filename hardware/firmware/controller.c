@@ -16,6 +16,7 @@ void controller_init(const ctl_params_t *p, ctl_state_t *s, const float *measure
 
 void controller_refresh(const ctl_params_t *p, ctl_state_t *s)
 {
+    pid_refresh(&p->pid, &s->pid);
     for (int r = 0; r < FW_ROWS; r++)
         for (int j = 0; j < FW_PUMPS; j++) s->table_sq[r][j] = p->table[r][j] * p->table[r][j];
     s->q2 = p->max_flow * p->max_flow;
@@ -55,7 +56,7 @@ void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, 
     float acc[FW_PUMPS] = {0};
     for (int i = 0; i < FW_AXES; i++) {
         float c = s->command[i];
-        const float *row = s->table_sq[c > 0.0f ? 2 * i : 2 * i + 1];
+        const float *row = s->table_sq[fw_gt(c, 0.0f) ? 2 * i : 2 * i + 1];
         float weight = p->actuation ? fw_absf(c) : c * c;
         for (int j = 0; j < FW_PUMPS; j++)
             if (fw_bits(row[j]) << 1) acc[j] = acc[j] + weight * row[j];

@@ -4,8 +4,10 @@
 #define MAD_TO_SIGMA 0x1.7b8bacp+0f /* float32(1.4826) */
 #define TWO_SQRT3 0x1.bb67aep+1f    /* float32(2 sqrt 3) */
 
-/* R = Rz(psi) Ry(theta) Rx(phi) as (cf, sf, ct, st, cp, sp), and the earth (y, z) of R (x, y, z) */
-typedef struct { float cf, sf, ct, st, cp, sp; } trig_t;
+/* R = Rz(psi) Ry(theta) Rx(phi) from (cf, sf, ct, st, cp, sp), its y and z rows formed once, as
+ * jaxauv.dynamics._body_to_earth groups them: sp ct x + (cp cf + sf st sp) y + (st sp cf - cp sf) z
+ * and -st x + ct sf y + ct cf z.  Each row entry is the same product either way, so this is exact. */
+typedef struct { float cf, sf, ct, st, cp, sp; float y0, y1, y2, z0, z1, z2; } trig_t;
 
 static trig_t trig(const float a[3])
 {
@@ -13,14 +15,19 @@ static trig_t trig(const float a[3])
     fw_sincos(a[0], &t.sf, &t.cf);
     fw_sincos(a[1], &t.st, &t.ct);
     fw_sincos(a[2], &t.sp, &t.cp);
+    t.y0 = t.sp * t.ct;
+    t.y1 = t.cp * t.cf + t.sf * t.st * t.sp;
+    t.y2 = t.st * t.sp * t.cf - t.cp * t.sf;
+    t.z0 = -t.st;
+    t.z1 = t.ct * t.sf;
+    t.z2 = t.ct * t.cf;
     return t;
 }
 
 static void body_to_earth_yz(const trig_t *c, float x, float y, float z, float *ey, float *ez)
 {
-    *ey = (c->sp * c->ct * x + (c->cp * c->cf + c->sf * c->st * c->sp) * y)
-          + (c->st * c->sp * c->cf - c->cp * c->sf) * z;
-    *ez = (-c->st * x + c->ct * c->sf * y) + c->ct * c->cf * z;
+    *ey = (c->y0 * x + c->y1 * y) + c->y2 * z;
+    *ez = (c->z0 * x + c->z1 * y) + c->z2 * z;
 }
 
 void est_init(const est_params_t *p, est_state_t *s, const est_start_t *st)
@@ -54,6 +61,17 @@ void est_refresh(const est_params_t *p, est_state_t *s)
 {
     for (int j = 0; j < FW_SONARS; j++) fw_sincos(p->angles[j], &s->beam_sin[j], &s->beam_cos[j]);
     for (int i = 0; i < 2; i++) fw_sincos(s->attitude[i], &s->att_sin[i], &s->att_cos[i]);
+    float T = p->kalman_period;
+    for (int i = 0; i < 2; i++) {
+        float q2 = p->kalman_q[i] * p->kalman_q[i];
+        s->k_r2[i] = p->kalman_r[i] * p->kalman_r[i];
+        s->k_2t[i] = 2.0f * T;
+        s->k_tt[i] = T * T;
+        s->k_htt[i] = 0.5f * T * T;
+        s->k_q3[i] = q2 * (T * (T * T)) / 3.0f;
+        s->k_q2[i] = q2 * (T * T) / 2.0f;
+        s->k_qt[i] = q2 * T;
+    }
 }
 
 /* median of 7 values >= +0 (window ranges pass the gate, deviations are absolute values).
@@ -78,7 +96,7 @@ static void attitude_step(const est_params_t *p, est_state_t *s, float att[3], c
     float s_phi = s->att_sin[0], c_phi = s->att_cos[0], s_th = s->att_sin[1], c_th = s->att_cos[1];
     float pr = rates[0], q = rates[1], r = rates[2];
     float lateral = q * s_phi + r * c_phi;
-    if (fw_absf(c_th) < 0x1.0624dep-10f) c_th = c_th < 0.0f ? -0x1.0624dep-10f : 0x1.0624dep-10f;
+    if (fw_lt(fw_absf(c_th), 0x1.0624dep-10f)) c_th = fw_lt(c_th, 0.0f) ? -0x1.0624dep-10f : 0x1.0624dep-10f;
     float ts = p->attitude_period, k = p->attitude_gain;
     float pred[3] = {s->attitude[0] + ts * (pr + lateral * s_th / c_th),
                      s->attitude[1] + ts * (q * c_phi - r * s_phi),
@@ -96,7 +114,7 @@ static int triangulate(const est_params_t *p, const est_state_t *s, const float 
     float py[FW_SONARS], pz[FW_SONARS];
     for (int j = 0; j < FW_SONARS; j++) {
         float x = ranges[j];
-        int beam_ok = fw_isfinite(x) && x >= p->min_range && x <= p->max_range && ok[j];
+        int beam_ok = fw_isfinite(x) && fw_ge(x, p->min_range) && fw_le(x, p->max_range) && ok[j];
         all_ok &= beam_ok;
         float r = beam_ok ? x : 1.0f;
         float by = p->mounts[3 * j + 1] + r * s->beam_cos[j];
@@ -108,8 +126,8 @@ static int triangulate(const est_params_t *p, const est_state_t *s, const float 
     float d0 = c0 - b0, d1 = c1 - b1;
     float sides2 = ((b0 * b0 + b1 * b1) + (c0 * c0 + c1 * c1)) + (d0 * d0 + d1 * d1);
     float cross = b0 * c1 - b1 * c0;
-    float quality = TWO_SQRT3 * fw_absf(cross) / (sides2 > 0.0f ? sides2 : 1.0f);
-    int valid = all_ok && quality >= p->min_quality;
+    float quality = TWO_SQRT3 * fw_absf(cross) / (fw_gt(sides2, 0.0f) ? sides2 : 1.0f);
+    int valid = all_ok && fw_ge(quality, p->min_quality);
     if (!valid) return 0; /* the caller keeps the previous fix */
     float l1 = (c0 * (c0 - b0) + c1 * (c1 - b1)) / (2.0f * cross);
     float cy = (py[0] + 0.5f * b0) + l1 * (-b1);
@@ -125,9 +143,8 @@ static void kalman_step(const est_params_t *p, est_state_t *s, const float z[2],
     for (int i = 0; i < 2; i++) {
         float *x = s->kalman_mean[i];
         float (*P)[2] = s->kalman_cov[i];
-        float r2 = p->kalman_r[i] * p->kalman_r[i];
         /* XLA divides by a broadcast denominator as a multiply by its reciprocal: so does this */
-        float inv = 1.0f / (P[0][0] + r2);
+        float inv = 1.0f / (P[0][0] + s->k_r2[i]);
         float g0 = ok ? P[0][0] * inv : 0.0f;
         float g1 = ok ? P[1][0] * inv : 0.0f;
         float innov = z[i] - x[0];
@@ -137,13 +154,12 @@ static void kalman_step(const est_params_t *p, est_state_t *s, const float z[2],
         float p00 = 0.5f * (n00 + n00), p01 = 0.5f * (n01 + n10), p11 = 0.5f * (n11 + n11);
         position[i] = xp;
         float T = p->kalman_period;
-        float q2 = p->kalman_q[i] * p->kalman_q[i];
-        x[0] = (xp + T * xv) + 0.5f * T * T * a[i];
+        x[0] = (xp + T * xv) + s->k_htt[i] * a[i];
         x[1] = xv + T * a[i];
-        P[0][0] = ((p00 + 2.0f * T * p01) + T * T * p11) + q2 * (T * (T * T)) / 3.0f;
-        P[0][1] = (p01 + T * p11) + q2 * (T * T) / 2.0f;
+        P[0][0] = ((p00 + s->k_2t[i] * p01) + s->k_tt[i] * p11) + s->k_q3[i];
+        P[0][1] = (p01 + T * p11) + s->k_q2[i];
         P[1][0] = P[0][1];
-        P[1][1] = p11 + q2 * T;
+        P[1][1] = p11 + s->k_qt[i];
     }
 }
 
@@ -161,7 +177,7 @@ void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out
     float last[FW_SONARS];
     for (int j = 0; j < FW_SONARS; j++) {
         float x = in->ranges[j];
-        int ok = in->echo[j] && due && x >= p->hampel_lower && x <= p->hampel_upper;
+        int ok = in->echo[j] && due && fw_ge(x, p->hampel_lower) && fw_le(x, p->hampel_upper);
         float col[FW_HAMPEL_WINDOW], dev[FW_HAMPEL_WINDOW];
         for (int w = 0; w < FW_HAMPEL_WINDOW; w++) {
             float shifted = w + 1 < FW_HAMPEL_WINDOW ? s->hampel_values[w + 1][j] : x;
@@ -172,7 +188,7 @@ void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out
         for (int w = 0; w < FW_HAMPEL_WINDOW; w++) dev[w] = fw_absf(col[w] - med);
         float mad = median7(dev);
         float threshold = fw_maxf(p->hampel_n_sigma * MAD_TO_SIGMA * mad, p->hampel_floor);
-        accepted[j] = ok && fw_absf(x - med) <= threshold;
+        accepted[j] = ok && fw_le(fw_absf(x - med), threshold);
         last[j] = accepted[j] ? x : s->hampel_last[j];
     }
     if (due) {

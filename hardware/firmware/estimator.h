@@ -46,6 +46,9 @@ typedef struct {
      * sin/cos of the attitude filter's roll and pitch, which the last step computed already */
     float beam_sin[FW_SONARS], beam_cos[FW_SONARS];
     float att_sin[2], att_cos[2];
+    /* the Kalman filter's parameter-only terms, per axis: r^2, 2 T, T T, (0.5 T) T, q^2 T^3 / 3,
+     * q^2 T^2 / 2, q^2 T (grouped as kalman_step groups them) */
+    float k_r2[2], k_2t[2], k_tt[2], k_htt[2], k_q3[2], k_q2[2], k_qt[2];
 } est_state_t;
 
 /* what est_init starts from: the declared start */

@@ -11,42 +11,75 @@
 #define FW_PI_F 0x1.921fb6p+1f
 #define FW_TWO_PI_F 0x1.921fb6p+2f /* 2 * float32(pi), exact */
 
-static inline uint32_t fw_bits(float x) { uint32_t u; memcpy(&u, &x, sizeof u); return u; }
+/* the small helpers are always inlined: -Os would otherwise call them, at a call's cost each */
+#define FW_INLINE static inline __attribute__((always_inline))
+
+/* type punning through a union (defined behaviour in C11) */
+FW_INLINE uint32_t fw_bits(float x) { union { float f; uint32_t u; } v = {x}; return v.u; }
 
 /* isfinite by the exponent bits, whatever the compiler's float options */
-static inline int fw_isfinite(float x) { return (fw_bits(x) & 0x7f800000u) != 0x7f800000u; }
+FW_INLINE int fw_isfinite(float x) { return (fw_bits(x) & 0x7f800000u) != 0x7f800000u; }
 
-static inline float fw_absf(float x) { return __builtin_fabsf(x); }
+FW_INLINE float fw_from_bits(uint32_t u) { union { uint32_t u; float f; } v = {u}; return v.f; }
 
-/* jnp.round: round half to even.  For |x| < 2^23, |x| + 2^23 has an ulp of exactly 1. */
+FW_INLINE float fw_absf(float x) { return fw_from_bits(fw_bits(x) & 0x7fffffffu); }
+
+/* IEEE comparisons on the bit patterns: exactly the float comparisons (NaN compares false,
+ * -0 == +0), without the soft-float library calls a Cortex-M3 would make for each one */
+FW_INLINE int fw_isnan(float x) { return (fw_bits(x) & 0x7fffffffu) > 0x7f800000u; }
+FW_INLINE int32_t fw_key(float x)
+{
+    uint32_t u = fw_bits(x);
+    return (u & 0x80000000u) ? -(int32_t)(u & 0x7fffffffu) : (int32_t)u;
+}
+FW_INLINE int fw_lt(float a, float b) { return !fw_isnan(a) && !fw_isnan(b) && fw_key(a) < fw_key(b); }
+FW_INLINE int fw_le(float a, float b) { return !fw_isnan(a) && !fw_isnan(b) && fw_key(a) <= fw_key(b); }
+FW_INLINE int fw_gt(float a, float b) { return fw_lt(b, a); }
+FW_INLINE int fw_ge(float a, float b) { return fw_le(b, a); }
+FW_INLINE int fw_eq(float a, float b) { return !fw_isnan(a) && !fw_isnan(b) && fw_key(a) == fw_key(b); }
+
+/* jnp.round: round half to even, on the bits (the sign of a zero result kept, as XLA keeps it) */
 static inline float fw_roundevenf(float x)
 {
-    float a = fw_absf(x);
-    if (!(a < 8388608.0f)) return x; /* already an integer, inf or nan */
-    float r = (a + 8388608.0f) - 8388608.0f;
-    return __builtin_copysignf(r, x);
+    uint32_t u = fw_bits(x), a = u & 0x7fffffffu, sign = u & 0x80000000u;
+    if (a >= 0x4b000000u) return x;                          /* |x| >= 2^23: whole already; inf, nan */
+    if (a <= 0x3f000000u) return fw_from_bits(sign);         /* |x| <= 0.5: 0 (0.5 rounds to even 0) */
+    if (a < 0x3f800000u) return fw_from_bits(sign | 0x3f800000u); /* 0.5 < |x| < 1: 1 */
+    uint32_t fb = 150u - (a >> 23);                          /* fraction bits: 1 .. 23 */
+    uint32_t mask = (1u << fb) - 1u, half = 1u << (fb - 1u), frac = a & mask, whole = a & ~mask;
+    if (frac > half || (frac == half && (whole & (1u << fb)))) whole += 1u << fb; /* carries into the exponent */
+    return fw_from_bits(sign | whole);
 }
 
 /* XLA's max/min propagate NaN; jnp.clip is min(max(x, lo), hi) */
-static inline float fw_maxf(float a, float b) { return (a != a || b != b) ? (a + b) : (a > b ? a : b); }
-static inline float fw_minf(float a, float b) { return (a != a || b != b) ? (a + b) : (a < b ? a : b); }
-static inline float fw_clipf(float x, float lo, float hi) { return fw_minf(fw_maxf(x, lo), hi); }
+FW_INLINE float fw_maxf(float a, float b) { return (fw_isnan(a) || fw_isnan(b)) ? (a + b) : (fw_gt(a, b) ? a : b); }
+FW_INLINE float fw_minf(float a, float b) { return (fw_isnan(a) || fw_isnan(b)) ? (a + b) : (fw_lt(a, b) ? a : b); }
+FW_INLINE float fw_clipf(float x, float lo, float hi) { return fw_minf(fw_maxf(x, lo), hi); }
 
-static inline float fw_signf(float x) { return x > 0.0f ? 1.0f : (x < 0.0f ? -1.0f : x); }
+FW_INLINE float fw_signf(float x) { return fw_gt(x, 0.0f) ? 1.0f : (fw_lt(x, 0.0f) ? -1.0f : x); }
+
+/* x - k * (hi + mid + lo) as the Cody-Waite split computes it.  With k = +-0 each product is a zero
+ * and the result is x itself, except that -0 - (-0) is +0: the M3 skips six soft-float operations
+ * for the angles a vehicle mostly meets, with the same bits. */
+FW_INLINE float fw_reduce(float x, float k, float hi, float mid, float lo)
+{
+    if ((fw_bits(k) << 1) == 0) return fw_from_bits(fw_bits(x) == 0x80000000u ? 0u : fw_bits(x));
+    return ((x - k * hi) - k * mid) - k * lo;
+}
 
 /* wrap_angle: a - 2 pi round(a / 2 pi) with the three-part Cody-Waite split of 4 * pi/2 */
 static inline float fw_wrap_angle(float a)
 {
     float k = fw_roundevenf(a * 0x1.45f306p-3f);
-    float r = ((a - k * 0x1.92p+2f) - k * 0x1.fb4p-10f) - k * 0x1.4442d2p-22f;
-    return r > FW_PI_F ? r - FW_TWO_PI_F : (r < -FW_PI_F ? r + FW_TWO_PI_F : r);
+    float r = fw_reduce(a, k, 0x1.92p+2f, 0x1.fb4p-10f, 0x1.4442d2p-22f);
+    return fw_gt(r, FW_PI_F) ? r - FW_TWO_PI_F : (fw_lt(r, -FW_PI_F) ? r + FW_TWO_PI_F : r);
 }
 
 /* sincos: one range reduction by pi/2 and the Taylor polynomials to r^15 / r^16 (Horner) */
 static inline void fw_sincos(float x, float *sin_out, float *cos_out)
 {
     float k = fw_roundevenf(x * 0x1.45f306p-1f);
-    float r = ((x - k * 0x1.92p+0f) - k * 0x1.fb4p-12f) - k * 0x1.4442d2p-24f;
+    float r = fw_reduce(x, k, 0x1.92p+0f, 0x1.fb4p-12f, 0x1.4442d2p-24f);
     float r2 = r * r;
     float s = -0x1.ae7f3ep-41f;
     s = s * r2 + 0x1.612462p-33f;
@@ -77,6 +110,6 @@ static inline void fw_sincos(float x, float *sin_out, float *cos_out)
 
 /* safe_sqrt: 0 at x <= 0 */
 float fw_sqrtf(float x);
-static inline float fw_safe_sqrt(float x) { return x > 0.0f ? fw_sqrtf(x) : 0.0f; }
+FW_INLINE float fw_safe_sqrt(float x) { return fw_gt(x, 0.0f) ? fw_sqrtf(x) : 0.0f; }
 
 #endif

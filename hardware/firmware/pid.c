@@ -3,10 +3,19 @@
 
 void pid_init(const pid_params_t *p, pid_state_t *s, const float *derivative_input)
 {
-    (void)p;
     for (int i = 0; i < FW_AXES; i++) {
         s->integrator[i] = 0.0f;
         s->filter[i] = derivative_input ? derivative_input[i] : 0.0f;
+    }
+    pid_refresh(p, s);
+}
+
+void pid_refresh(const pid_params_t *p, pid_state_t *s)
+{
+    for (int i = 0; i < FW_AXES; i++) {
+        s->dn[i] = p->D[i] * p->N[i];
+        s->its[i] = p->I[i] * p->period;
+        s->nts[i] = p->N[i] * p->period;
     }
 }
 
@@ -16,19 +25,19 @@ void pid_step(const pid_params_t *p, pid_state_t *s, const pid_in_t *in, pid_out
         float e = in->error[i];
         float diff = in->derivative_input[i] - s->filter[i];
         if (p->angular[i]) diff = fw_wrap_angle(diff);
-        float d_path = p->D[i] * p->N[i] * diff;
+        float d_path = s->dn[i] * diff; /* (D N) diff */
         float raw = p->form ? p->P[i] * ((e + s->integrator[i]) + d_path)
                             : (p->P[i] * e + s->integrator[i]) + d_path;
         float limit = p->output_limit[i];
         out->u[i] = fw_clipf(raw, -limit, limit);
-        float integrand = p->I[i] * p->period * e;
+        float integrand = s->its[i] * e;
         if (p->anti_windup) {
-            int saturated = fw_absf(raw) > limit;
+            int saturated = fw_gt(fw_absf(raw), limit);
             /* in the ideal form the integrator feeds the output through P */
             float push = p->form ? integrand * p->P[i] : integrand;
-            if (saturated && fw_signf(push) == fw_signf(raw)) integrand = 0.0f;
+            if (saturated && fw_eq(fw_signf(push), fw_signf(raw))) integrand = 0.0f;
         }
-        float filter = s->filter[i] + p->N[i] * p->period * diff;
+        float filter = s->filter[i] + s->nts[i] * diff;
         if (p->angular[i]) filter = fw_wrap_angle(filter);
         s->filter[i] = filter;
         s->integrator[i] = s->integrator[i] + integrand;

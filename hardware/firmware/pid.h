@@ -21,6 +21,8 @@ typedef struct {
 typedef struct {
     float integrator[FW_AXES]; /* x_i [output units] */
     float filter[FW_AXES];     /* x_f [error units] */
+    /* derived from the parameters by pid_init / pid_refresh: D N, I Ts, N Ts (as pid_step groups them) */
+    float dn[FW_AXES], its[FW_AXES], nts[FW_AXES];
 } pid_state_t;
 
 typedef struct {
@@ -34,6 +36,7 @@ typedef struct {
 
 /* zero integrator; the filter at zero, or at derivative_input when it is not NULL (bumpless start) */
 void pid_init(const pid_params_t *p, pid_state_t *s, const float *derivative_input);
+void pid_refresh(const pid_params_t *p, pid_state_t *s);
 void pid_step(const pid_params_t *p, pid_state_t *s, const pid_in_t *in, pid_out_t *out);
 
 #endif

@@ -1,9 +1,12 @@
 /* Host unit tests of the failsafe, the gains store and the framing (make unit).
  * Prints "unit: N checks, F failed" and, for the Python side to decode, one ACTUATORS frame as hex. */
+#include <math.h>
 #include <stdio.h>
+#include <stdlib.h>
 #include <string.h>
 
 #include "controller.h"
+#include "fw_math.h"
 #include "failsafe.h"
 #include "gains_store.h"
 #include "protocol.h"
@@ -119,8 +122,37 @@ static void test_framing(void)
     CHECK(proto_step(&pp, &rx, &zero, &f) == 0 && rx.rejected == 2);
 }
 
+static int same_bits(float a, float b) { return fw_bits(a) == fw_bits(b); }
+
+/* the bit-level helpers against the C library (round-to-nearest-even is the default mode) */
+static void test_math(void)
+{
+    const float edge[] = {0.0f, -0.0f, 0.5f, -0.5f, 1.5f, -1.5f, 2.5f, 0.49999997f, 0.50000006f, 8388607.5f,
+                          4194303.5f, 8388608.0f, -8388609.0f, 1e30f, -3.5f, 1.0f / 0.0f};
+    for (size_t i = 0; i < sizeof edge / sizeof edge[0]; i++) CHECK(same_bits(fw_roundevenf(edge[i]), nearbyintf(edge[i])));
+    srand(1);
+    int bad_round = 0, bad_cmp = 0;
+    for (int i = 0; i < 200000; i++) {
+        uint32_t u = ((uint32_t)rand() << 17) ^ (uint32_t)rand();
+        float x = fw_from_bits(u), y = fw_from_bits(u ^ (uint32_t)rand());
+        if (!fw_isnan(x) && !same_bits(fw_roundevenf(x), nearbyintf(x))) bad_round++;
+        if (fw_lt(x, y) != (x < y) || fw_le(x, y) != (x <= y) || fw_eq(x, y) != (x == y)) bad_cmp++;
+        float a = (float)rand() / (float)RAND_MAX * 8.0f - 4.0f;
+        if (!same_bits(fw_roundevenf(a), nearbyintf(a))) bad_round++;
+    }
+    CHECK(bad_round == 0);
+    CHECK(bad_cmp == 0);
+    CHECK(fw_eq(0.0f, -0.0f) && !fw_lt(-0.0f, 0.0f) && !fw_eq(NAN, NAN) && !fw_lt(NAN, 1.0f));
+    CHECK(same_bits(fw_wrap_angle(-0.0f), 0.0f));  /* (-0 - (-0) k 2 pi) is +0, as in JAX */
+    CHECK(fw_wrap_angle(7.0f) > 0.71f && fw_wrap_angle(7.0f) < 0.72f && fw_wrap_angle(-3.2f) > 3.0f);
+    float s, c;
+    fw_sincos(2.0f, &s, &c);
+    CHECK(fabsf(s - sinf(2.0f)) < 2e-7f && fabsf(c - cosf(2.0f)) < 2e-7f);
+}
+
 int main(void)
 {
+    test_math();
     test_failsafe();
     test_gains_store();
     test_framing();
