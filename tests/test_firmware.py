@@ -227,6 +227,51 @@ def test_m3_instructions_per_step(golden, build_dir):
     assert worst < 30000  # 26k measured: a regression bound
 
 
+def test_m3_link_and_gains_under_qemu(tmp_path):
+    """The board image over its UART: boot state, gains read back and set (CRC as the Python codec
+    computes it), refused while armed or unstable, saved only with the right CRC; bad frames counted."""
+    need("make", "arm-none-eabi-gcc", "qemu-system-arm")
+    from jaxauv.hil import protocol as P
+    from jaxauv.hil.messages import CAUSE, GAIN_OPTIONS, MODE, NAK_REASON, STATE, PROTOCOL_VERSION
+    from jaxauv.hil.pil import Link, Qemu, build_image
+
+    elf, _ = build_image((FW / "generated" / "jaxauv_gains.h").read_text(), str(tmp_path))
+    with Qemu(elf, str(tmp_path)) as q:
+        link = Link(q.sock)
+        boot = link.wait(lambda m: isinstance(m, P.Status), timeout=20)
+        assert (boot.state, boot.cause, boot.protocol_version) == (STATE["disarmed"], CAUSE["boot"], PROTOCOL_VERSION)
+        link.send(P.GainsGet(seq=1))
+        ack = link.wait(lambda m: isinstance(m, P.GainsAck))
+        rec = json.loads((resources.files("jaxauv") / "data" / "recommended_gains.json").read_text())
+        assert ack.P == tuple(float(np.float32(rec[a]["P"])) for a in ("surge", "sway", "heave", "pitch", "yaw"))
+        fields = {k: getattr(ack, k) for k in ("P", "I", "D", "N", "period_s", "output_limit", "options")}
+        assert ack.crc == P.gains_crc(P.GainsSet(seq=0, **fields)) == boot.gains_crc and not ack.saved
+        new = P.GainsSet(seq=2, **dict(fields, P=(1.0, 2.0, 3.0, 4.0, 5.0)))
+        link.send(new)
+        ack = link.wait(lambda m: isinstance(m, P.GainsAck))
+        assert ack.P == (1.0, 2.0, 3.0, 4.0, 5.0) and ack.crc == P.gains_crc(new) and not ack.saved
+        link.send(P.GainsSet(seq=3, **dict(fields, N=(30.0,) * 5)))  # N Ts = 3: unstable filter
+        nak = link.wait(lambda m: isinstance(m, P.Nak))
+        assert (nak.refused_seq, nak.reason) == (3, NAK_REASON["invalid_value"])
+        link.send(P.GainsSave(seq=4, crc=(ack.crc + 1) & 0xFFFF))
+        assert link.wait(lambda m: isinstance(m, P.Nak)).reason == NAK_REASON["crc_mismatch"]
+        link.send(P.GainsSave(seq=5, crc=ack.crc))
+        saved = link.wait(lambda m: isinstance(m, P.GainsAck))
+        assert saved.saved and saved.crc == ack.crc
+        link.send(P.Arm(seq=6, mode=MODE["onboard"]))
+        assert link.wait(lambda m: isinstance(m, P.Status)).state == STATE["armed"]
+        link.send(new)
+        assert link.wait(lambda m: isinstance(m, P.Nak)).reason == NAK_REASON["wrong_state"]
+        frame = bytearray(P.encode(P.GainsGet(seq=7)))
+        frame[2] ^= 0x10  # a flipped bit
+        q.sock.sendall(bytes(frame) + P.encode(P.GainsGet(seq=8), version=PROTOCOL_VERSION + 1))
+        link.send(P.GainsGet(seq=9))
+        status = link.wait(lambda m: isinstance(m, P.Status) and m.accepted >= 8)
+        assert status.rejected == 2 and status.state == STATE["armed"]
+        # the default scenario's options: anti-windup, derivative on measurement, desaturate, thrust, parallel
+        assert fields["options"] == sum(GAIN_OPTIONS.values())
+
+
 # ------------------------------------------------------------------------------ processor in the loop
 
 @pytest.fixture(scope="session")

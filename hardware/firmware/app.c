@@ -21,33 +21,39 @@ static const fs_params_t fs_params = {300u};
 static const est_params_t est_params = JAXAUV_EST_PARAMS;
 static const est_start_t est_start = JAXAUV_EST_START;
 static const float measurement0[5] = JAXAUV_MEASUREMENT0;
+static const ctl_params_t ctl_defaults = JAXAUV_CTL_PARAMS;
 
-static ctl_params_t ctl_params = JAXAUV_CTL_PARAMS;
-static gs_params_t gs_params;
-static proto_state_t rx;
-static fs_state_t fs;
-static gs_state_t gs;
-static est_state_t est;
-static ctl_state_t ctl;
-static float setpoint[5];
-static float duty[FW_PUMPS];
-static float measurement[5];
-static uint8_t host_sensors; /* SENSORS come from the host (processor in the loop) */
-static uint8_t controller_ran;
-static uint16_t tx_seq;
-static uint32_t last_period_ms, last_heartbeat_ms, last_status_ms;
-static uint32_t overruns;
+/* the firmware's one state block */
+typedef struct {
+    ctl_params_t ctl_params; /* compiled-in, then the gains in use applied */
+    gs_params_t gs_params;
+    proto_state_t rx;
+    fs_state_t fs;
+    gs_state_t gs;
+    est_state_t est;
+    ctl_state_t ctl;
+    float setpoint[5];
+    float duty[FW_PUMPS];
+    float measurement[5];
+    uint8_t host_sensors; /* SENSORS come from the host (processor in the loop) */
+    uint8_t controller_ran;
+    uint16_t tx_seq;
+    uint32_t last_period_ms, last_heartbeat_ms, last_status_ms;
+    uint32_t overruns;
+} app_t;
+
+static app_t app;
 
 static void send(uint8_t id, const uint8_t *payload, uint8_t len)
 {
     uint8_t out[JAXAUV_MAX_ENCODED];
-    size_t n = proto_encode(id, tx_seq++, payload, len, out);
+    size_t n = proto_encode(id, app.tx_seq++, payload, len, out);
     hal_serial_write(out, (int)n);
 }
 
 static void send_heartbeat(void)
 {
-    jaxauv_heartbeat_t m = {0, hal_millis(), fs.state};
+    jaxauv_heartbeat_t m = {0, hal_millis(), app.fs.state};
     uint8_t p[JAXAUV_MSG_HEARTBEAT_LEN];
     jaxauv_heartbeat_pack(&m, p);
     send(JAXAUV_MSG_HEARTBEAT_ID, p, sizeof p);
@@ -55,8 +61,8 @@ static void send_heartbeat(void)
 
 static void send_status(void)
 {
-    jaxauv_status_t m = {0, fs.state, fs.cause, fs.mode, rx.accepted, rx.rejected, overruns,
-                         FW_FIRMWARE_VERSION, JAXAUV_PROTOCOL_VERSION, gs.crc};
+    jaxauv_status_t m = {0, app.fs.state, app.fs.cause, app.fs.mode, app.rx.accepted, app.rx.rejected, app.overruns,
+                         FW_FIRMWARE_VERSION, JAXAUV_PROTOCOL_VERSION, app.gs.crc};
     uint8_t p[JAXAUV_MSG_STATUS_LEN];
     jaxauv_status_pack(&m, p);
     send(JAXAUV_MSG_STATUS_ID, p, sizeof p);
@@ -74,15 +80,15 @@ static void send_gains_ack(void)
 {
     jaxauv_gains_ack_t m;
     memset(&m, 0, sizeof m);
-    memcpy(m.P, gs.gains.P, sizeof m.P);
-    memcpy(m.I, gs.gains.I, sizeof m.I);
-    memcpy(m.D, gs.gains.D, sizeof m.D);
-    memcpy(m.N, gs.gains.N, sizeof m.N);
-    m.period_s = gs.gains.period_s;
-    m.output_limit = gs.gains.output_limit;
-    m.options = gs.gains.options;
-    m.crc = gs.crc;
-    m.saved = gs.saved;
+    memcpy(m.P, app.gs.gains.P, sizeof m.P);
+    memcpy(m.I, app.gs.gains.I, sizeof m.I);
+    memcpy(m.D, app.gs.gains.D, sizeof m.D);
+    memcpy(m.N, app.gs.gains.N, sizeof m.N);
+    m.period_s = app.gs.gains.period_s;
+    m.output_limit = app.gs.gains.output_limit;
+    m.options = app.gs.gains.options;
+    m.crc = app.gs.crc;
+    m.saved = app.gs.saved;
     uint8_t p[JAXAUV_MSG_GAINS_ACK_LEN];
     jaxauv_gains_ack_pack(&m, p);
     send(JAXAUV_MSG_GAINS_ACK_ID, p, sizeof p);
@@ -91,20 +97,20 @@ static void send_gains_ack(void)
 static void pumps_apply(int enabled)
 {
     float off[FW_PUMPS] = {0};
-    hal_pumps(enabled ? duty : off);
+    hal_pumps(enabled ? app.duty : off);
 }
 
 static void failsafe_event(uint8_t event, uint8_t mode, uint16_t seq, fs_out_t *out)
 {
     fs_in_t in = {hal_millis(), event, mode, seq};
-    fs_step(&fs_params, &fs, &in, out);
+    fs_step(&fs_params, &app.fs, &in, out);
     if (out->changed) {
         /* the moment of the change, stamped with the Due clock */
         send_heartbeat();
         send_status();
     }
     if (!out->pumps_enabled) {
-        for (int j = 0; j < FW_PUMPS; j++) duty[j] = 0.0f;
+        for (int j = 0; j < FW_PUMPS; j++) app.duty[j] = 0.0f;
         pumps_apply(0);
     }
 }
@@ -113,34 +119,32 @@ static void failsafe_event(uint8_t event, uint8_t mode, uint16_t seq, fs_out_t *
 static void control_step(const est_in_t *in)
 {
     est_out_t eo;
-    est_step(&est_params, &est, in, &eo);
-    for (int i = 0; i < 5; i++) measurement[i] = eo.measurement[i];
+    est_step(&est_params, &app.est, in, &eo);
+    for (int i = 0; i < 5; i++) app.measurement[i] = eo.measurement[i];
     fs_out_t fo;
     failsafe_event(FS_EVENT_NONE, 0, 0, &fo);
-    if (fo.pumps_enabled && fs.mode == JAXAUV_MODE_ONBOARD) {
+    if (fo.pumps_enabled && app.fs.mode == JAXAUV_MODE_ONBOARD) {
         ctl_in_t ci;
         ctl_out_t co;
         for (int i = 0; i < 5; i++) {
-            ci.setpoint[i] = setpoint[i];
-            ci.measurement[i] = measurement[i];
+            ci.setpoint[i] = app.setpoint[i];
+            ci.measurement[i] = app.measurement[i];
         }
-        controller_step(&ctl_params, &ctl, &ci, &co);
-        controller_ran = 1;
-        for (int j = 0; j < FW_PUMPS; j++) duty[j] = fw_clipf(co.flows[j] / ctl_params.max_flow, 0.0f, 1.0f);
+        controller_step(&app.ctl_params, &app.ctl, &ci, &co);
+        app.controller_ran = 1;
+        for (int j = 0; j < FW_PUMPS; j++) app.duty[j] = fw_clipf(co.flows[j] / app.ctl_params.max_flow, 0.0f, 1.0f);
         pumps_apply(1);
     }
     jaxauv_actuators_t a;
     memset(&a, 0, sizeof a);
     a.armed = fo.pumps_enabled;
-    a.state = fs.state;
-    for (int j = 0; j < FW_PUMPS; j++) a.duty[j] = fo.pumps_enabled ? duty[j] : 0.0f;
-    for (int i = 0; i < 5; i++) a.measurement[i] = fw_isfinite(measurement[i]) ? measurement[i] : 0.0f;
-    a.faults = (uint16_t)(ctl.faults > 0xFFFF ? 0xFFFF : ctl.faults);
+    a.state = app.fs.state;
+    for (int j = 0; j < FW_PUMPS; j++) a.duty[j] = fo.pumps_enabled ? app.duty[j] : 0.0f;
+    for (int i = 0; i < 5; i++) a.measurement[i] = fw_isfinite(app.measurement[i]) ? app.measurement[i] : 0.0f;
+    a.faults = (uint16_t)(app.ctl.faults > 0xFFFF ? 0xFFFF : app.ctl.faults);
     uint8_t p[JAXAUV_MSG_ACTUATORS_LEN];
     jaxauv_actuators_pack(&a, p);
     send(JAXAUV_MSG_ACTUATORS_ID, p, sizeof p);
-    /* processor in the loop: the period is the host's frame, so is the heartbeat (Due clock) */
-    if (host_sensors) send_heartbeat();
 }
 
 static void est_input_from_sensors(const jaxauv_sensors_t *m, est_in_t *in)
@@ -167,7 +171,7 @@ static void dispatch(const proto_frame_t *f)
         jaxauv_arm_unpack(f->payload, f->seq, &m);
         if (m.mode > JAXAUV_MODE_ONBOARD) { send_nak(f, JAXAUV_NAK_INVALID_VALUE); break; }
         /* re-arming after a run starts the controller afresh, bumpless on the last measurement */
-        if (controller_ran) controller_init(&ctl_params, &ctl, measurement);
+        if (app.controller_ran) controller_init(&app.ctl_params, &app.ctl, app.measurement);
         failsafe_event(FS_EVENT_ARM, m.mode, f->seq, &fo);
         break;
     }
@@ -178,10 +182,10 @@ static void dispatch(const proto_frame_t *f)
         jaxauv_command_t m;
         jaxauv_command_unpack(f->payload, f->seq, &m);
         if (!jaxauv_command_valid(&m)) { send_nak(f, JAXAUV_NAK_INVALID_VALUE); break; }
-        if (fs.mode != JAXAUV_MODE_TETHERED) { send_nak(f, JAXAUV_NAK_WRONG_STATE); break; }
+        if (app.fs.mode != JAXAUV_MODE_TETHERED) { send_nak(f, JAXAUV_NAK_WRONG_STATE); break; }
         failsafe_event(FS_EVENT_STREAM, 0, f->seq, &fo);
         if (fo.fresh && fo.pumps_enabled) {
-            for (int j = 0; j < FW_PUMPS; j++) duty[j] = m.armed ? m.duty[j] : 0.0f;
+            for (int j = 0; j < FW_PUMPS; j++) app.duty[j] = m.armed ? m.duty[j] : 0.0f;
             pumps_apply(1);
         }
         break;
@@ -190,17 +194,21 @@ static void dispatch(const proto_frame_t *f)
         jaxauv_setpoint_t m;
         jaxauv_setpoint_unpack(f->payload, f->seq, &m);
         if (!jaxauv_setpoint_valid(&m)) { send_nak(f, JAXAUV_NAK_INVALID_VALUE); break; }
-        if (fs.mode != JAXAUV_MODE_ONBOARD) { send_nak(f, JAXAUV_NAK_WRONG_STATE); break; }
+        if (app.fs.mode != JAXAUV_MODE_ONBOARD) { send_nak(f, JAXAUV_NAK_WRONG_STATE); break; }
         failsafe_event(FS_EVENT_STREAM, 0, f->seq, &fo);
-        if (fo.fresh)
-            for (int i = 0; i < 5; i++) setpoint[i] = m.setpoint[i];
+        if (fo.fresh) {
+            for (int i = 0; i < 5; i++) app.setpoint[i] = m.setpoint[i];
+            /* processor in the loop: the period is the host's, and the heartbeat marks each accepted
+             * setpoint on the Due clock (the failsafe's reference) */
+            if (app.host_sensors) send_heartbeat();
+        }
         break;
     }
     case JAXAUV_MSG_SENSORS_ID: {
         jaxauv_sensors_t m;
         jaxauv_sensors_unpack(f->payload, f->seq, &m);
         if (!jaxauv_sensors_valid(&m)) { send_nak(f, JAXAUV_NAK_INVALID_VALUE); break; }
-        host_sensors = 1;
+        app.host_sensors = 1;
         est_in_t in;
         est_input_from_sensors(&m, &in);
         control_step(&in);
@@ -209,13 +217,13 @@ static void dispatch(const proto_frame_t *f)
     case JAXAUV_MSG_GAINS_SET_ID: {
         jaxauv_gains_set_t m;
         jaxauv_gains_set_unpack(f->payload, f->seq, &m);
-        if (fs.state == JAXAUV_STATE_ARMED) { send_nak(f, JAXAUV_NAK_WRONG_STATE); break; }
+        if (app.fs.state == JAXAUV_STATE_ARMED) { send_nak(f, JAXAUV_NAK_WRONG_STATE); break; }
         if (!gs_valid(&m)) { send_nak(f, JAXAUV_NAK_INVALID_VALUE); break; }
-        gs.gains = m;
-        gs.crc = gs_crc(&m);
-        gs.saved = 0;
-        gs_apply(&m, &ctl_params);
-        controller_init(&ctl_params, &ctl, controller_ran ? measurement : measurement0);
+        app.gs.gains = m;
+        app.gs.crc = gs_crc(&m);
+        app.gs.saved = 0;
+        gs_apply(&m, &app.ctl_params);
+        controller_init(&app.ctl_params, &app.ctl, app.controller_ran ? app.measurement : measurement0);
         send_gains_ack();
         break;
     }
@@ -226,11 +234,11 @@ static void dispatch(const proto_frame_t *f)
     case JAXAUV_MSG_GAINS_SAVE_ID: {
         jaxauv_gains_save_t m;
         jaxauv_gains_save_unpack(f->payload, f->seq, &m);
-        if (m.crc != gs.crc) { send_nak(f, JAXAUV_NAK_CRC_MISMATCH); break; }
+        if (m.crc != app.gs.crc) { send_nak(f, JAXAUV_NAK_CRC_MISMATCH); break; }
         uint8_t block[GS_BLOCK_SIZE];
-        gs_encode(&gs, block);
+        gs_encode(&app.gs, block);
         if (!hal_flash_write(block, sizeof block)) { send_nak(f, JAXAUV_NAK_STORE_FAILED); break; }
-        gs.saved = 1;
+        app.gs.saved = 1;
         send_gains_ack();
         break;
     }
@@ -244,17 +252,18 @@ static void dispatch(const proto_frame_t *f)
 
 void app_init(void)
 {
-    proto_init(&proto_params, &rx);
-    fs_init(&fs_params, &fs);
-    gs_from_params(&ctl_params, &gs_params.defaults);
+    app.ctl_params = ctl_defaults;
+    proto_init(&proto_params, &app.rx);
+    fs_init(&fs_params, &app.fs);
+    gs_from_params(&app.ctl_params, &app.gs_params.defaults);
     uint8_t block[GS_BLOCK_SIZE];
-    gs_init(&gs_params, &gs, hal_flash_read(block, sizeof block) ? block : 0);
-    gs_apply(&gs.gains, &ctl_params);
-    est_init(&est_params, &est, &est_start);
-    controller_init(&ctl_params, &ctl, measurement0);
-    for (int i = 0; i < 5; i++) measurement[i] = measurement0[i];
+    gs_init(&app.gs_params, &app.gs, hal_flash_read(block, sizeof block) ? block : 0);
+    gs_apply(&app.gs.gains, &app.ctl_params);
+    est_init(&est_params, &app.est, &est_start);
+    controller_init(&app.ctl_params, &app.ctl, measurement0);
+    for (int i = 0; i < 5; i++) app.measurement[i] = measurement0[i];
     pumps_apply(0);
-    last_period_ms = last_heartbeat_ms = last_status_ms = hal_millis();
+    app.last_period_ms = app.last_heartbeat_ms = app.last_status_ms = hal_millis();
     send_status();
 }
 
@@ -264,38 +273,38 @@ void app_poll(void)
     proto_frame_t f;
     int n = hal_serial_read(buf, sizeof buf);
     for (int i = 0; i < n; i++)
-        if (proto_step(&proto_params, &rx, &buf[i], &f)) dispatch(&f);
+        if (proto_step(&proto_params, &app.rx, &buf[i], &f)) dispatch(&f);
     fs_out_t fo;
     failsafe_event(FS_EVENT_NONE, 0, 0, &fo);
     uint32_t now = hal_millis();
-    if (!host_sensors && (uint32_t)(now - last_period_ms) >= FW_PERIOD_MS) {
+    if (!app.host_sensors && (uint32_t)(now - app.last_period_ms) >= FW_PERIOD_MS) {
         /* the Due on its own sensors: one period */
-        if ((uint32_t)(now - last_period_ms) >= 2u * FW_PERIOD_MS) overruns++;
-        last_period_ms = now;
+        if ((uint32_t)(now - app.last_period_ms) >= 2u * FW_PERIOD_MS) app.overruns++;
+        app.last_period_ms = now;
         jaxauv_sensors_t m;
         memset(&m, 0, sizeof m);
         int imu_fresh = hal_imu_read(m.attitude_rad, m.rates_radps, m.accel_mps2, &m.imu_calibration);
         if (hal_sonar_read(m.range_mm)) {
             m.due_time_ms = now;
             m.flags = (uint8_t)((imu_fresh ? 0u : JAXAUV_SENSOR_FLAG_IMU_STALE)
-                                | (fs.state == JAXAUV_STATE_ARMED ? JAXAUV_SENSOR_FLAG_ARMED : 0u)
-                                | (fs.state == JAXAUV_STATE_FAILSAFE ? JAXAUV_SENSOR_FLAG_FAILSAFE : 0u));
+                                | (app.fs.state == JAXAUV_STATE_ARMED ? JAXAUV_SENSOR_FLAG_ARMED : 0u)
+                                | (app.fs.state == JAXAUV_STATE_FAILSAFE ? JAXAUV_SENSOR_FLAG_FAILSAFE : 0u));
             uint8_t p[JAXAUV_MSG_SENSORS_LEN];
             jaxauv_sensors_pack(&m, p);
             send(JAXAUV_MSG_SENSORS_ID, p, sizeof p);
-            if (fs.mode == JAXAUV_MODE_ONBOARD) {
+            if (app.fs.mode == JAXAUV_MODE_ONBOARD) {
                 est_in_t in;
                 est_input_from_sensors(&m, &in);
                 control_step(&in);
             }
         }
     }
-    if ((uint32_t)(now - last_heartbeat_ms) >= FW_PERIOD_MS) {
-        last_heartbeat_ms = now;
+    if (!app.host_sensors && (uint32_t)(now - app.last_heartbeat_ms) >= FW_PERIOD_MS) {
+        app.last_heartbeat_ms = now;
         send_heartbeat();
     }
-    if ((uint32_t)(now - last_status_ms) >= 1000u) {
-        last_status_ms = now;
+    if ((uint32_t)(now - app.last_status_ms) >= 1000u) {
+        app.last_status_ms = now;
         send_status();
     }
     hal_watchdog_kick();

@@ -276,7 +276,8 @@ def _failsafe_check(link, sens, plant, noise, sense, setpoints, ctrl, range_lsb,
 
     n = noise.uniforms.shape[0]
     k_noise = jax.tree.map(lambda x: x[min(ticks, n) - 1], noise)
-    # the heartbeat that followed the last accepted SETPOINT (processed just before the last SENSORS)
+    # under the host's SENSORS the firmware sends a heartbeat as it accepts each SETPOINT: the last
+    # armed one is stamped with the Due clock at the last accepted command
     beats = [m for _, m in link.log if isinstance(m, P.Heartbeat)]
     last_armed = max(m.uptime_ms for m in beats if m.state == STATE["armed"])
     seq = ticks + 100
