@@ -22,7 +22,7 @@ from ._util import wrap_angle
 from .dynamics import PlantState
 from .filters import accel_to_pipe, attitude_filter_step, hampel_step, kalman_step, sliding_step
 from .imu import IMUTruth, imu_step_with_noise
-from .sensors import SensorInfo, SensorNoise, Sensors, SensorState, _sonar_readings
+from .sensors import SensorInfo, SensorNoise, Sensors, SensorState, _sonar_readings, _stage
 from .sonar import Pipe, triangulate
 
 
@@ -52,8 +52,8 @@ def raw_readings(params: Sensors, state: SensorState, plant: PlantState, pipe: P
     nu = plant.nu
     accel_body = (nu[:3] - state.nu_prev[:3]) / params.imu.period + jnp.cross(nu[3:], nu[:3])
     truth = IMUTruth(attitude=plant.eta[3:6], rates=nu[3:], accel=accel_body)
-    imu_state, reading = imu_step_with_noise(params.imu, state.imu, truth, noise.imu)
-    ranges, echo = _sonar_readings(params, pipe, plant.eta, noise)
+    imu_state, reading = _stage(*imu_step_with_noise(params.imu, state.imu, truth, noise.imu))
+    ranges, echo = _stage(*_sonar_readings(params, pipe, plant.eta, noise))
     surge = nu[0] + params.surge_noise * noise.normals[-1]
     raw = RawReadings(attitude=reading.attitude, rates=reading.rates, accel=reading.accel, ranges=ranges,
                       echo=echo, surge=surge.astype(nu.dtype))
@@ -64,7 +64,8 @@ def estimator_step(params: Sensors, pipe_radius, state: SensorState, raw: RawRea
     """The onboard estimator: raw readings -> the controller's (5,) measurement (second half of ``sensors_step``).
 
     Returns ``(state, (measurement, info))``; the same operations in the same
-    order as ``sensors_step``, so the two agree to the bit.
+    order as ``sensors_step``, and the same fusion barriers between its stages
+    (XLA's rounding can depend on what it fuses), so the two agree to the bit.
     """
     attitude = raw.attitude + state.attitude0
     attitude = jnp.stack([attitude[0], attitude[1], wrap_angle(attitude[2])])
@@ -72,8 +73,9 @@ def estimator_step(params: Sensors, pipe_radius, state: SensorState, raw: RawRea
         att_state = state.attitude
     else:
         att_state, attitude = attitude_filter_step(params.attitude_filter, state.attitude, (attitude, raw.rates))
+    attitude, att_state = _stage(attitude, att_state)
     due = True if params.sonar_every == 1 else (state.tick % params.sonar_every) == 0
-    hampel, filtered = hampel_step(params.hampel, state.hampel, raw.ranges, raw.echo & due)
+    hampel, filtered = _stage(*hampel_step(params.hampel, state.hampel, raw.ranges, raw.echo & due))
     if params.sonar_every > 1:
         hampel = jax.tree.map(lambda new, old: jnp.where(due, new, old), hampel, state.hampel)
     ok = hampel.accepted & due
@@ -81,7 +83,7 @@ def estimator_step(params: Sensors, pipe_radius, state: SensorState, raw: RawRea
                              previous=state.fix, valid_mask=ok, min_range=params.nominal.min_range,
                              max_range=params.nominal.max_range, attitude=attitude)
     valid = valid & due
-    fix = jnp.where(valid, fix - params.bias_correction, state.fix)
+    fix, valid = _stage(jnp.where(valid, fix - params.bias_correction, state.fix), valid)
     sliding, kalman = state.sliding, state.kalman
     if params.estimator == "sliding":
         sliding, estimate = sliding_step(params.sliding, state.sliding, fix, valid)

@@ -10,10 +10,10 @@ sonar dropouts, spikes and NaN ranges, and NaN / inf setpoints and
 measurements handed to the controller.  ``make -C hardware/firmware
 test-golden GOLDEN=DIR`` replays them through the C and counts mismatches.
 
-Bit-exact agreement needs XLA's backend at optimisation level 0 (no fused
-multiply-adds) and every parameter passed at run time, not baked in as a
-constant (XLA turns ``x / c`` into ``x * (1/c)`` for constants):
-:func:`main` sets the flag before JAX starts its backend.
+Bit-exact agreement needs no fused multiply-adds in XLA (:data:`XLA_EXACT_FLAGS`)
+and every parameter passed at run time, not baked in as a constant (XLA turns
+``x / c`` into ``x * (1/c)`` for constants): :func:`cmd_export_c` runs itself
+again with the flags when they are not set.
 
 File format (``golden.bin``): little-endian 32-bit words, a header, the
 parameters, the initial states, then one record per tick; the field lists
@@ -33,7 +33,10 @@ MAGIC = 0x5647584A  # "JXGV"
 VERSION = 1
 MIN_TICKS = 2000
 ESTIMATORS_C = {"kalman": 0, "raw": 2}
-XLA_EXACT_FLAG = "--xla_backend_optimization_level=0"
+#: XLA flags under which the JAX float32 arithmetic is the C's, operation for operation: the backend at
+#: optimisation level 0 (no fused multiply-adds from LLVM), and the CPU's instruction set capped at AVX,
+#: which has no FMA instructions (XLA:CPU's fusion emitters still contract some a*b + c at level 0)
+XLA_EXACT_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_max_isa=AVX")
 
 # (name, count, kind) with kind "f" (float32), "u" (uint32), "i" (int32)
 CTL_PARAMS = [("P", 5, "f"), ("I", 5, "f"), ("D", 5, "f"), ("N", 5, "f"), ("table", 70, "f"),
@@ -365,7 +368,8 @@ def export(vehicle, gains, scenario, seed, ticks, source):
 def cmd_export_c(args):
     """CLI handler: ``jaxauv export-c --gains G.json [--scenario S.toml] [--ticks N] --out DIR``."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if XLA_EXACT_FLAG not in flags:
+    missing = [f for f in XLA_EXACT_FLAGS if f not in flags.split()]
+    if missing:
         # XLA reads its flags when the backend starts, which importing jaxauv already did: run again
         # in a fresh interpreter with the flag set
         import subprocess
@@ -374,7 +378,7 @@ def cmd_export_c(args):
         argv = ["export-c", "--out", args.out] + [x for k in ("gains", "scenario", "ticks")
                                                   if getattr(args, k) is not None
                                                   for x in (f"--{k}", str(getattr(args, k)))]
-        env = dict(os.environ, XLA_FLAGS=(flags + " " + XLA_EXACT_FLAG).strip())
+        env = dict(os.environ, XLA_FLAGS=" ".join([flags, *missing]).strip())
         code = subprocess.run([sys.executable, "-m", "jaxauv.cli", *argv], env=env).returncode
         if code:
             raise SystemExit(code)

@@ -18,7 +18,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 FW = ROOT / "hardware" / "firmware"
-EXACT = {"XLA_FLAGS": "--xla_backend_optimization_level=0"}
+EXACT = {"XLA_FLAGS": "--xla_backend_optimization_level=0 --xla_cpu_max_isa=AVX"}  # firmware_export.XLA_EXACT_FLAGS
 GOLDEN_LINE = re.compile(r"golden: (\d+) ticks, (\d+) mismatches, max ULP (\d+)")
 
 
@@ -43,13 +43,40 @@ def build_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("fwbuild")
 
 
+ALT_OPTIONS = {  # every option the default scenario does not use
+    'estimator = "kalman"': 'estimator = "raw"\nsonar_period_s = 0.2\nattitude_filter = false',
+    'mixer = "desaturate"': 'mixer = "clip"\nform = "ideal"\nanti_windup = false',
+    'actuation = "thrust"': 'actuation = "flow"',
+    "derivative_on_measurement = true": "derivative_on_measurement = false",
+}
+
+
 @pytest.fixture(scope="session")
-def golden(tmp_path_factory):
-    """One export-c run (the default scenario and gains, 2000 ticks), shared by the tests."""
+def goldens(tmp_path_factory):
+    """Two export-c runs side by side (the two cores): the default scenario and gains, and the same
+    scenario with every other controller and estimator option; 2000 ticks each.  The recommended
+    gains are tuned for the default options: with the others the vehicle drifts to the wall after
+    about 45 s, which leaves the rest of that run to the lost-fix paths."""
     out = tmp_path_factory.mktemp("golden")
-    r = cli("export-c", "--out", str(out), env=EXACT)
-    assert r.returncode == 0, r.stderr
-    return out
+    src = (resources.files("jaxauv") / "data" / "table4_set1.toml").read_text()
+    for a, b in ALT_OPTIONS.items():
+        assert a in src
+        src = src.replace(a, b)
+    (out / "alt.toml").write_text(src)
+    env = dict(os.environ, PYTHONPATH=str(ROOT), **EXACT)
+    jobs = {"default": [], "alt": ["--scenario", str(out / "alt.toml")]}
+    procs = {k: subprocess.Popen([sys.executable, "-m", "jaxauv.cli", "export-c", *extra, "--out", str(out / k)],
+                                 cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for k, extra in jobs.items()}
+    for k, p in procs.items():
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err
+    return {k: out / k for k in jobs}
+
+
+@pytest.fixture(scope="session")
+def golden(goldens):
+    return goldens["default"]
 
 
 def _golden_result(text):
@@ -96,8 +123,9 @@ def test_estimator_split_is_sensors_step(vehicle32):
 
 def test_golden_layout_is_the_c_header():
     """tests and C read the same file: the C structs list the Python fields in order, with their types."""
-    from jaxauv.firmware_export import HEADER, RECORD
+    from jaxauv.firmware_export import HEADER, RECORD, XLA_EXACT_FLAGS
 
+    assert EXACT["XLA_FLAGS"].split() == list(XLA_EXACT_FLAGS)
     text = (FW / "test" / "golden.h").read_text()
     ctype = {"f": "float", "u": "uint32_t", "i": "int32_t"}
     for name, fields in (("golden_header_t", HEADER), ("golden_record_t", RECORD)):
@@ -167,10 +195,11 @@ def test_c_units(build_dir):
     assert msg.duty == (0.0, 0.25, 0.5, 1.0, 0.0, 0.125, 0.75) and msg.measurement[4] == -3.0
 
 
-def test_host_golden_bit_exact(golden, build_dir):
+@pytest.mark.parametrize("which", ["default", "alt"])
+def test_host_golden_bit_exact(goldens, build_dir, which):
     need("make", "cc")
-    r = make(f"BUILD={build_dir}", "test-golden", f"GOLDEN={golden}")
-    print(r.stdout)
+    r = make(f"BUILD={build_dir}", "test-golden", f"GOLDEN={goldens[which]}")
+    print(which, r.stdout)
     assert _golden_result(r.stdout) == (2000, 0, 0), r.stdout + r.stderr
     assert r.returncode == 0
 
@@ -208,10 +237,11 @@ def test_m3_image_fits(build_dir):
     assert text > 4000  # the core is in it, not stubbed out
 
 
-def test_m3_golden_under_qemu(golden, build_dir):
+@pytest.mark.parametrize("which", ["default", "alt"])
+def test_m3_golden_under_qemu(goldens, build_dir, which):
     need("make", "arm-none-eabi-gcc", "qemu-system-arm")
-    r = make(f"BUILD={build_dir}", "m3-golden", f"GOLDEN={golden}")
-    print(r.stdout)
+    r = make(f"BUILD={build_dir}", "m3-golden", f"GOLDEN={goldens[which]}")
+    print(which, r.stdout)
     assert _golden_result(r.stdout) == (2000, 0, 0), r.stdout + r.stderr
 
 

@@ -27,6 +27,8 @@ static uint32_t ulp_distance(float a, float b)
 
 typedef struct { uint32_t mismatches, max_ulp; int bad_tick; } tally_t;
 
+static float max_abs_est, max_abs_ctl, *max_abs_now = &max_abs_est;
+
 static uint32_t tick_now;
 
 static int cmp_(const char *name, const float *got, const float *want, int n, uint32_t *max_ulp)
@@ -34,7 +36,13 @@ static int cmp_(const char *name, const float *got, const float *want, int n, ui
     int bad = 0;
     for (int i = 0; i < n; i++) {
         uint32_t d = ulp_distance(got[i], want[i]);
-        if (d) { bad = 1; gv_report(name, tick_now, i, got[i], want[i], d); }
+        if (d) {
+            bad = 1;
+            gv_report(name, tick_now, i, got[i], want[i], d);
+            float e = got[i] - want[i];
+            e = e < 0.0f ? -e : e;
+            if (e > *max_abs_now) *max_abs_now = e;
+        }
         if (d > *max_ulp) *max_ulp = d;
     }
     return bad;
@@ -134,6 +142,7 @@ int golden_main(void)
     for (uint32_t k = 0; k < h.ticks; k++) {
         if (gv_read(fd, &r, sizeof r) != (long)sizeof r) { gv_print("golden: file truncated\n"); gv_exit(2); }
         tick_now = k;
+        max_abs_now = &max_abs_est;
         est_in_t ein;
         memcpy(ein.attitude, r.raw_attitude, sizeof ein.attitude);
         memcpy(ein.rates, r.raw_rates, sizeof ein.rates);
@@ -151,6 +160,7 @@ int golden_main(void)
         eb |= cmp(es.attitude, r.est_attitude, 3, &est.max_ulp);
         eb |= cmp(es.hampel_last, r.est_hampel_last, 3, &est.max_ulp);
 
+        max_abs_now = &max_abs_ctl;
         ctl_in_t cin;
         memcpy(cin.setpoint, r.ctl_setpoint, sizeof cin.setpoint);
         memcpy(cin.measurement, r.ctl_measurement, sizeof cin.measurement);
@@ -177,6 +187,15 @@ int golden_main(void)
     p = put_s(p, "), controller "); p = put_u(p, ctl.mismatches); p = put_s(p, " (max ULP ");
     p = put_u(p, ctl.max_ulp); p = put_s(p, ", first at tick "); p = put_u(p, (uint32_t)(ctl.bad_tick < 0 ? 0 : ctl.bad_tick));
     p = put_s(p, ")\n");
+    *p = 0;
+    gv_print(line);
+    /* the largest absolute differences, in units of 1e-9 (m, rad, m^3/s, ...) */
+    p = line;
+    p = put_s(p, "golden: max abs difference x 1e-9: estimator ");
+    p = put_u(p, (uint32_t)(max_abs_est * 1e9f + 0.5f));
+    p = put_s(p, ", controller ");
+    p = put_u(p, (uint32_t)(max_abs_ctl * 1e9f + 0.5f));
+    p = put_s(p, "\n");
     *p = 0;
     gv_print(line);
     gv_exit(all_bad ? 1 : 0);
