@@ -3,6 +3,11 @@
     sensors_init(params, plant0, pipe, key) -> state
     sensors_step(params, state, (plant, pipe), key) -> (state, (measurement, info))
 
+which is the device side and the host side of the wire in turn:
+
+    sensors_measure(params, state, (plant, pipe), key) -> (state, reading)      what the Due measures
+    sensors_estimate(params, state, reading, pipe) -> (state, (measurement, info))   what the host estimates
+
 Chain, per control tick:
 
 * BNO055 IMU (:mod:`jaxauv.imu`): attitude relative to the reset at start,
@@ -36,7 +41,7 @@ from .dynamics import PlantState
 from .filters import (AttitudeFilter, Hampel, HampelState, KalmanFusion, KalmanState, SlidingAverage,
                       SlidingState, accel_to_pipe, attitude_filter_init, attitude_filter_step, attitude_gain,
                       hampel_init, hampel_step, kalman_init, kalman_step, sliding_init, sliding_step)
-from .imu import IMU, IMUState, IMUTruth, imu_init, imu_step_with_noise, paper_imu
+from .imu import IMU, IMUReading, IMUState, IMUTruth, imu_init, imu_step_with_noise, paper_imu
 from .sonar import Pipe, SonarArray, paper_sonars, triangulate, wall_distances
 
 ESTIMATORS = ("kalman", "sliding", "raw")
@@ -267,12 +272,33 @@ def _stage(*values):
     return jax.lax.optimization_barrier(values)
 
 
-def sensors_step(params: Sensors, state: SensorState, inputs: tuple[PlantState, Pipe], key=None, *,
-                 noise: SensorNoise | None = None):
-    """One control tick of the chain.  Returns ``(state, (measurement (5,), info))``.
+class SensorReading(eqx.Module):
+    """One tick's raw readings: what the device measures and sends over the wire (SENSORS).
 
-    The randomness comes from ``key``, or from ``noise`` drawn beforehand with
-    :func:`draw_noise` (what the rollout does, for speed; same distribution).
+    The chain splits here: :func:`sensors_measure` is the device side (the
+    IMU, the sonars' ray casts with their noise, quantisation, dropouts and
+    spikes, the surge-speed sensor), :func:`sensors_estimate` the host or
+    firmware side (attitude filter, Hampel filter, triangulation, fusion).
+    The simulation runs both in one tick; the emulated Due runs the first and
+    the hardware host loop the second on readings from the wire.
+    """
+
+    imu: IMUReading
+    """The BNO055's attitude (relative to its reset), rates and acceleration."""
+    ranges: jax.Array
+    """(B,) reported sonar ranges [m] (a spike reads max_range; a dropped echo's value is unused)."""
+    echo: jax.Array
+    """(B,) whether each sonar heard an echo."""
+    surge: jax.Array
+    """() surge-speed reading [m/s]."""
+
+
+def sensors_measure(params: Sensors, state: SensorState, inputs: tuple[PlantState, Pipe], key=None, *,
+                    noise: SensorNoise | None = None):
+    """Device side of one tick: plant truth -> raw readings.  Returns ``(state, reading)``.
+
+    Updates only the IMU's state and the previous velocities (``state.imu``,
+    ``state.nu_prev``); everything else belongs to :func:`sensors_estimate`.
     """
     plant, pipe = inputs
     if noise is None:
@@ -281,18 +307,31 @@ def sensors_step(params: Sensors, state: SensorState, inputs: tuple[PlantState, 
     nu = plant.nu
     accel_body = (nu[:3] - state.nu_prev[:3]) / period + jnp.cross(nu[3:], nu[:3])
     truth = IMUTruth(attitude=plant.eta[3:6], rates=nu[3:], accel=accel_body)
-    imu_state, reading = imu_step_with_noise(params.imu, state.imu, truth, noise.imu)
+    imu_state, imu = imu_step_with_noise(params.imu, state.imu, truth, noise.imu)
+    imu_state, imu = _stage(imu_state, imu)
+    ranges, echo = _stage(*_sonar_readings(params, pipe, plant.eta, noise))
+    surge = nu[0] + params.surge_noise * noise.normals[-1]
+    reading = SensorReading(imu=imu, ranges=ranges, echo=echo, surge=surge)
+    return dataclasses.replace(state, imu=imu_state, nu_prev=nu), reading
+
+
+def sensors_estimate(params: Sensors, state: SensorState, reading: SensorReading, pipe: Pipe):
+    """Host (or firmware) side of one tick: raw readings -> the controller's measurement.
+
+    Returns ``(state, (measurement (5,), info))``; the sonars count as due
+    every ``sonar_every`` ticks of ``state.tick``.
+    """
+    imu = reading.imu
     # the IMU reads relative to its reset; the setpoints are absolute, so add the declared start back
-    attitude = reading.attitude + state.attitude0
+    attitude = imu.attitude + state.attitude0
     attitude = jnp.stack([attitude[0], attitude[1], wrap_angle(attitude[2])])  # a stack, not a scatter
     if params.attitude_filter is None:
         att_state = state.attitude
     else:
-        att_state, attitude = attitude_filter_step(params.attitude_filter, state.attitude,
-                                                   (attitude, reading.rates))
-    imu_state, reading, attitude, att_state = _stage(imu_state, reading, attitude, att_state)
+        att_state, attitude = attitude_filter_step(params.attitude_filter, state.attitude, (attitude, imu.rates))
+    attitude, att_state = _stage(attitude, att_state)
 
-    ranges, echo = _stage(*_sonar_readings(params, pipe, plant.eta, noise))
+    ranges, echo = reading.ranges, reading.echo
     # every tick when sonar_every == 1: a Python True, so the holds below cost nothing
     due = True if params.sonar_every == 1 else (state.tick % params.sonar_every) == 0
     hampel, filtered = _stage(*hampel_step(params.hampel, state.hampel, ranges, echo & due))
@@ -313,13 +352,25 @@ def sensors_step(params: Sensors, state: SensorState, inputs: tuple[PlantState, 
             sliding = jax.tree.map(lambda new, old: jnp.where(due, new, old), sliding, state.sliding)
             estimate = jnp.where(due, estimate, state.estimate)
     elif params.estimator == "kalman":
-        accel = accel_to_pipe(attitude, reading.accel)
+        accel = accel_to_pipe(attitude, imu.accel)
         kalman, est = kalman_step(params.kalman, state.kalman, fix, accel, valid)
         estimate = est.position
     else:
         estimate = fix
-    surge = nu[0] + params.surge_noise * noise.normals[-1]
-    measurement = jnp.stack([surge, estimate[0], estimate[1], attitude[1], attitude[2]])
-    new = SensorState(imu=imu_state, hampel=hampel, sliding=sliding, kalman=kalman, attitude=att_state, fix=fix,
-                      estimate=estimate, nu_prev=nu, attitude0=state.attitude0, tick=state.tick + 1)
-    return new, (measurement.astype(nu.dtype), SensorInfo(ranges=filtered, fix=fix, fix_valid=valid))
+    dtype = state.nu_prev.dtype
+    measurement = jnp.stack([reading.surge.astype(dtype), estimate[0], estimate[1], attitude[1], attitude[2]])
+    new = dataclasses.replace(state, hampel=hampel, sliding=sliding, kalman=kalman, attitude=att_state, fix=fix,
+                              estimate=estimate, tick=state.tick + 1)
+    return new, (measurement.astype(dtype), SensorInfo(ranges=filtered, fix=fix, fix_valid=valid))
+
+
+def sensors_step(params: Sensors, state: SensorState, inputs: tuple[PlantState, Pipe], key=None, *,
+                 noise: SensorNoise | None = None):
+    """One control tick of the chain: :func:`sensors_measure` then :func:`sensors_estimate`.
+
+    Returns ``(state, (measurement (5,), info))``.  The randomness comes from
+    ``key``, or from ``noise`` drawn beforehand with :func:`draw_noise` (what
+    the rollout does, for speed; same distribution).
+    """
+    state, reading = sensors_measure(params, state, inputs, key, noise=noise)
+    return sensors_estimate(params, state, reading, inputs[1])
