@@ -197,12 +197,13 @@ def _fuzz(n, seed):
         bad = _mutate(rng, frame[:-1])
         marker = _random_message(rng)
         out = d.feed(bad + b"\x00" + P.encode(marker))
-        # whatever comes out must be an intact message: the marker, or the original if the mutation
-        # happened to leave the frame's decoded bytes unchanged
+        # whatever comes out must be an intact message: the marker, or the original when the mutation
+        # left its bytes whole between delimiters (e.g. a 0x00 inserted in front of it)
+        intact = frame[:-1] in bad.split(b"\x00")
         for m in out:
             if m == marker:
                 good += 1
-            elif not (m == msg and bad == frame[:-1]):
+            elif not (m == msg and intact):
                 wrong += 1
     return d, wrong, good
 
