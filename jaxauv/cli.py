@@ -312,6 +312,8 @@ def build_parser():
     s.add_argument("--current-mps", nargs=3, type=float, default=[0.0, 0.0, 0.0], metavar=("X", "Y", "Z"),
                    help="known water current, earth frame (default still water)")
     s.add_argument("--window-s", type=float, help="multiple-shooting window length (default 10 s)")
+    from .hil.cli import register as register_hardware  # hil, virtual-due, deploy
+    register_hardware(sub)
     return p
 
 
@@ -321,6 +323,8 @@ def main(argv=None):
 
     handlers = {"simulate": cmd_simulate, "evaluate": cmd_evaluate, "openloop": cmd_openloop, "jets": cmd_jets,
                 "tune": cmd_tune, "identify": cmd_identify}
+    from .hil.cli import handlers as hardware_handlers
+    handlers.update(hardware_handlers())
     try:
         handlers[args.command](args)
     except _Fail as exc:
