@@ -14,7 +14,8 @@ Rules (the firmware's, see hardware/PROTOCOL.md):
 * a stream frame whose seq is not newer than the last one is ignored;
 * no fresh stream frame for 300 ms while armed: pumps off, failsafe,
   latched until the next ARM (the check runs at least every 5 ms and trips
-  at 295 ms, so the pumps are off within 300 ms of the last valid frame);
+  at 270 ms, so that even a late wake-up of this process on a busy machine
+  has the pumps off within 300 ms of the last valid frame);
 * the host closing the port (EIO on the master, a pulled cable) while
   armed: pumps off at once, failsafe ``link_lost``;
 * opening the port resets the board: nothing is read or sent for
@@ -55,9 +56,13 @@ from . import protocol as P
 from .models import World
 
 COMMAND_TIMEOUT_S = 0.3
-"""No fresh stream frame for this long while armed: pumps off, latched."""
+"""The rule: pumps off, latched, no later than this after the last fresh stream frame while armed."""
+TRIP_AFTER_S = 0.27
+"""When the emulation trips: 30 ms early, the room a loaded host OS needs to wake this process
+(measured late wake-ups of several ms on a busy 2-core machine); the firmware, with its 1 ms loop,
+trips at the full 300 ms."""
 CHECK_EVERY_S = 0.005
-"""The loop wakes at least this often while armed; the trip comes this much early, so it is never late."""
+"""The loop wakes at least this often while armed."""
 FIRMWARE_VERSION = 1
 
 
@@ -123,7 +128,7 @@ class Firmware:
 
     def check(self, now: float):
         """The stream watchdog; returns an event when it trips."""
-        if self.armed and now - self.last_fresh >= COMMAND_TIMEOUT_S - CHECK_EVERY_S:
+        if self.armed and now - self.last_fresh >= TRIP_AFTER_S:
             return self._off("failsafe", "command_timeout", now)
         return None
 

@@ -1,0 +1,268 @@
+"""The host loop and the failsafes against the emulated Due running in real time on a pty."""
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+serial = pytest.importorskip("serial", reason="pyserial is not installed")
+
+import hil_support as H  # noqa: E402
+from jaxauv import io  # noqa: E402
+from jaxauv.hil import messages as M, protocol as P  # noqa: E402
+from jaxauv.hil.host import HostLoop  # noqa: E402
+from jaxauv.hil.link import Link, open_port  # noqa: E402
+from jaxauv.hil.virtual_due import COMMAND_TIMEOUT_S, TRIP_AFTER_S  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def scenario(tmp_path_factory):
+    return H.write_scenario(tmp_path_factory.mktemp("hil-loop"))
+
+
+@pytest.fixture(scope="module")
+def due(scenario, tmp_path_factory):
+    proc = H.DueProcess(scenario, tmp_path_factory.getbasetemp())
+    try:
+        proc.wait_port()
+        yield proc
+    finally:
+        proc.close()
+
+
+@pytest.fixture(scope="module")
+def world(scenario, due):
+    # compiled here while the device compiles in its own process
+    return H.world(scenario)
+
+
+def _connect(due):
+    due.drain()
+    c = H.Client(due.port)
+    due.event("booted", 10)
+    c.wait(P.Status, 5)
+    return c
+
+
+def _close(due, c):
+    """Close, and wait until the Due has seen it (a reopen before that would look like no unplug at all)."""
+    c.close()
+    due.event("disconnected", 5)
+
+
+def _arm_and_stream(due, c, seconds=0.6):
+    c.link.send(P.Arm(seq=1, mode=M.MODE["tethered"]))
+    c.wait(P.Status, 2, lambda m: m.state == M.STATE["armed"])
+    last = None
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        last = c.command(0.5)
+        c.link.poll(0.1)
+    line = due.wait(lambda o: "tick" in o and o["armed"] and o["duty"][0] > 0, 2)
+    assert line["duty"] == pytest.approx([0.5] * 7)
+    return last
+
+
+def test_host_loop_tethered_real_time(due, world, scenario, tmp_path):
+    due.drain()
+    link = Link(open_port(due.port))
+    try:
+        loop = HostLoop(world, link, mode="tethered", duration=2.0, out_dir=str(tmp_path), port_name=due.port)
+        code = loop.run()
+    finally:
+        link.close()
+    assert code == 0, loop.transitions
+    assert [t["to"] for t in loop.transitions] == ["arming", "running", "done"]
+    stats = json.loads((tmp_path / "hil.json").read_text())
+    assert stats["periods"] == 20 and stats["frames"]["rejected"] == 0 and stats["failsafe_events"] == []
+    assert stats["stale_sensor_ticks"] == 0
+    assert stats["device"]["protocol_version"] == M.PROTOCOL_VERSION
+    print(f"\nhost loop 2 s: missed {stats['missed_deadlines']}, jitter p99 {stats['tick_jitter_ms']['p99']:.2f} ms, "
+          f"latency p99 {stats['controller_latency_ms']['p99']:.2f} ms")
+    # the file identify reads: simulate's columns, then the raw readings
+    log = io.read_trajectory_csv(tmp_path / "trajectory.csv")
+    assert len(log["t_s"]) == 20 and list(log)[:len(io.CSV_COLUMNS)] == io.CSV_COLUMNS
+    assert np.allclose(np.diff(log["t_s"]), 0.1)
+    # the Due drove the pumps with what the host sent: the duties in its log are the host's
+    duties = np.stack([log[f"duty{i}"] for i in range(1, 8)], 1)
+    assert np.all((duties >= 0) & (duties <= 1)) and duties.max() > 0.1
+    assert np.allclose(np.stack([log[f"Qcmd{i}_lps"] for i in range(1, 8)], 1),
+                       duties * world.max_flow * 1e3, atol=1e-6)
+    # the raw pitch reading plus the declared start is what the estimator filtered
+    assert np.all(np.abs(log["imu_pitch_deg"] - log["pitch_deg"]) < 1.0)
+    ranges = np.stack([log[c] for c in ("range_a_mm", "range_b_mm", "range_c_mm")], 1)
+    assert np.all((ranges == -1) | ((ranges > 100) & (ranges <= 2000)))
+    assert due.wait(lambda o: o.get("event") == "disconnected", 5)
+
+
+def test_failsafe_stream_stopped_latched(due):
+    c = _connect(due)
+    try:
+        last = _arm_and_stream(due, c)
+        ev = due.event("failsafe", 2)
+        latency = ev["mono_s"] - last
+        print(f"\nstream stopped -> pumps off: {latency * 1e3:.1f} ms after the last valid COMMAND")
+        assert ev["cause"] == "command_timeout"
+        assert TRIP_AFTER_S <= latency <= COMMAND_TIMEOUT_S  # never early, never late
+        # latched: a fresh command stream alone does not restart the pumps
+        for _ in range(5):
+            c.command(0.7)
+            c.link.poll(0.05)
+        line = due.wait(lambda o: "tick" in o, 2)
+        line = due.wait(lambda o: "tick" in o, 2)
+        assert line["failsafe"] and line["duty"] == [0.0] * 7
+        st = c.wait(P.Status, 3, lambda m: m.state == M.STATE["failsafe"])
+        assert st.cause == M.CAUSE["command_timeout"]
+        # ARM, then a fresh stream, re-enables
+        c.link.send(P.Arm(seq=2, mode=M.MODE["tethered"]))
+        c.wait(P.Status, 2, lambda m: m.state == M.STATE["armed"])
+        for _ in range(4):
+            c.command(0.25)
+            c.link.poll(0.1)
+        line = due.wait(lambda o: "tick" in o and o["duty"][0] > 0, 2)
+        assert line["duty"] == pytest.approx([0.25] * 7) and not line["failsafe"]
+    finally:
+        _close(due, c)
+
+
+def test_repeated_seq_does_not_feed_the_watchdog(due):
+    c = _connect(due)
+    start = len(due.log)
+    try:
+        c.link.send(P.Arm(seq=1, mode=M.MODE["tethered"]))
+        c.wait(P.Status, 2, lambda m: m.state == M.STATE["armed"])
+        first = c.command(0.5, seq=100)
+        # the same seq again and older ones, every 50 ms: all ignored
+        for i in range(12):
+            c.command(0.9, seq=100 if i % 2 else 40)
+            c.link.poll(0.05)
+        ev = due.event("failsafe", 2)
+        assert ev["cause"] == "command_timeout"
+        assert ev["mono_s"] - first <= COMMAND_TIMEOUT_S
+        ticks = [o for o in due.log[start:] if "tick" in o and o["armed"]]
+        assert all(d in (0.0, 0.5) for o in ticks for d in o["duty"])  # 0.9 was never applied
+    finally:
+        _close(due, c)
+
+
+def test_failsafe_cable_pulled(due):
+    c = _connect(due)
+    _arm_and_stream(due, c, 0.4)
+    closed = time.monotonic()
+    c.close()
+    ev = due.event("failsafe", 2)
+    latency = ev["mono_s"] - closed
+    print(f"\ncable pulled -> pumps off: {latency * 1e3:.1f} ms after the port closed")
+    assert ev["cause"] == "link_lost" and latency <= COMMAND_TIMEOUT_S
+    due.event("disconnected", 5)
+
+
+def test_failsafe_host_killed(due, scenario, tmp_path, tmp_path_factory):
+    due.drain()
+    host = subprocess.Popen([sys.executable, "-m", "jaxauv.cli", "hil", "--port", due.port, "--scenario", scenario,
+                             "--duration", "60", "--out", str(tmp_path)], env=H.env(tmp_path_factory.getbasetemp()),
+                            cwd=H.ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        due.wait(lambda o: "tick" in o and o["armed"] and max(o["duty"]) > 0, 240)
+        due.wait(lambda o: "tick" in o, 2)
+        host.send_signal(signal.SIGKILL)
+        killed = time.monotonic()
+        ev = due.event("failsafe", 2)
+    finally:
+        if host.poll() is None:
+            host.kill()
+        host.wait(10)
+    due.event("disconnected", 5)
+    latency = ev["mono_s"] - killed
+    print(f"\nhost killed (-9) -> pumps off: {latency * 1e3:.1f} ms")
+    assert latency <= COMMAND_TIMEOUT_S
+    # the killed run's log is whole up to its last period (flushed every tick)
+    log = io.read_trajectory_csv(tmp_path / "trajectory.csv")
+    assert len(log["t_s"]) >= 1
+
+
+def test_host_stall_trips_the_watchdog(due, world):
+    """The loop sends nothing while its controller stalls, so the Due times out (no heartbeat thread)."""
+    due.drain()
+    link = Link(open_port(due.port))
+    try:
+        loop = HostLoop(world, link, mode="tethered", duration=3.0, port_name=due.port, stall=(5, 0.6))
+        code = loop.run()
+    finally:
+        link.close()
+    ev = due.wait(lambda o: o.get("event") == "failsafe", 5)
+    due.event("disconnected", 5)
+    assert ev["cause"] == "command_timeout" and ev["since_stream_s"] <= COMMAND_TIMEOUT_S
+    assert code == 1 and loop.state == "failsafe"
+    assert any("failsafe" in t["why"] for t in loop.transitions)
+
+
+def test_paper_hil_takes_the_imu_attitude_as_setpoint(due, world, tmp_path):
+    due.drain()
+    link = Link(open_port(due.port))
+    try:
+        loop = HostLoop(world, link, mode="paper-hil", duration=1.0, out_dir=str(tmp_path), port_name=due.port)
+        assert loop.run() == 0
+    finally:
+        link.close()
+    due.event("disconnected", 5)
+    log = io.read_trajectory_csv(tmp_path / "trajectory.csv")
+    fresh = log["fault"] == 0
+    assert fresh.sum() >= 8
+    assert np.allclose(log["pitch_sp_deg"][fresh], log["imu_pitch_deg"][fresh], atol=1e-5)
+    assert np.allclose(log["yaw_sp_deg"][fresh], log["imu_yaw_deg"][fresh], atol=1e-5)
+    # the Due stayed disarmed; the host's own vehicle moved
+    assert not any(o["armed"] for o in due.log[-8:] if "tick" in o)
+    assert np.ptp(log["Q1_lps"]) > 0
+
+
+def test_refuses_1200_baud(due, tmp_path):
+    from jaxauv.cli import main
+
+    assert main(["hil", "--port", due.port, "--baud", "1200", "--out", str(tmp_path / "o")]) == 2
+    assert not (tmp_path / "o").exists()  # refused before anything was loaded or opened
+
+
+def test_1200_baud_trap_on_the_due_side(due):
+    """A 1200-baud open is reported and refused; closing it erases the emulated flash (saved gains)."""
+    from jaxauv.hil.deploy import deploy
+
+    due.drain()
+    c = H.Client(due.port)
+    try:
+        due.event("booted", 10)
+        c.wait(P.Status, 5)
+        c.link.send(P.GainsGet(seq=1))
+        defaults = c.wait(P.GainsAck, 2)
+        changed = P.GainsSet(**{f.name: getattr(defaults, f.name) for f in M.BY_NAME["GAINS_SET"].fields})
+        changed = dataclasses.replace(changed, P=(1.0, 2.0, 3.0, 4.0, 5.0))
+        saved = deploy(c.link, changed, save=True, out=open(os.devnull, "w"))
+        assert saved.saved
+    finally:
+        _close(due, c)
+    trap = serial.Serial(due.port, 1200, timeout=0)  # pyserial itself: our open_port would refuse
+    try:
+        ev = due.event("baud_1200", 5)
+        assert "1200" in ev["why"]
+        time.sleep(0.4)
+        trap.write(P.encode(P.GainsGet(seq=2)))
+        time.sleep(0.3)
+        assert trap.read(4096) == b""  # refused: no frame comes back
+    finally:
+        trap.close()
+    due.event("flash_erased", 5)
+    c = H.Client(due.port)
+    try:
+        due.event("booted", 10)
+        c.wait(P.Status, 5)
+        c.link.send(P.GainsGet(seq=3))
+        after = c.wait(P.GainsAck, 2)
+        assert not after.saved and after.crc == defaults.crc != saved.crc
+    finally:
+        _close(due, c)
