@@ -344,6 +344,13 @@ class HostLoop:
                 self.link.send(P.Setpoint(seq=self.link.next_seq("SETPOINT"),
                                           setpoint=tuple(float(x) for x in w.setpoint(tick))))
                 sent = time.monotonic()
+                if self.lockstep:  # the Due answers this tick's setpoint with this tick's ACTUATORS
+                    a = self.link.wait_for(lambda m: isinstance(m, P.Actuators) and m.seq == (tick & 0xFFFF), 2.0,
+                                           sink=self._ingest)
+                    if a is None:
+                        self._transition("failsafe", f"no ACTUATORS for tick {tick} within 2 s")
+                        return 1
+                    self.actuators = a
                 a = self.actuators
                 duty = a.duty if a is not None else (0.0,) * M.N_PUMPS
                 flows = np.asarray(duty) * w.max_flow

@@ -241,12 +241,19 @@ class VirtualDue:
         time_ms = int(round(self.tick * self.period * 1000)) if self.lockstep else int((now - self.boot_at) * 1000)
         self.last_sensors = w.sensors_message(self.reading, seq=self.tick, time_ms=time_ms, flags=flags)
         self._write(self.last_sensors)
-        if not self.lockstep and fw.mode == "onboard" and fw.armed:
+        if fw.mode != "onboard":
+            self._actuators()
+        elif not self.lockstep and fw.armed:
             self._onboard_control()
+            self._actuators()
+        self._period_line()
+
+    def _actuators(self):
+        """ACTUATORS for this tick: the duties in force and, onboard, the estimate they came from."""
+        fw = self.firmware
         meas = (0.0,) * M.N_AXES if self.estimated is None else self.estimated
         self._write(P.Actuators(seq=self.tick & 0xFFFF, armed=fw.pumps_on, state=M.STATE[fw.state],
                                 duty=fw.duty if fw.pumps_on else (0.0,) * M.N_PUMPS, measurement=meas, faults=0))
-        self._period_line()
 
     def _onboard_control(self):
         """The firmware's own estimator on this tick's reading (once), then its controller when the pumps run."""
@@ -393,6 +400,7 @@ class VirtualDue:
             if stepped and self.lockstep:
                 if fw.mode == "onboard":
                     self._onboard_control()
+                    self._actuators()
                 self._advance()
                 self._measure(now)
         ev = fw.check(now)
