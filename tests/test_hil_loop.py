@@ -229,7 +229,42 @@ def test_refuses_1200_baud(due, tmp_path):
     assert not (tmp_path / "o").exists()  # refused before anything was loaded or opened
 
 
-def test_1200_baud_trap_on_the_due_side(due):
+def _gains_ack(due):
+    c = _connect(due)
+    try:
+        c.link.send(P.GainsGet(seq=1))
+        return c.wait(P.GainsAck, 2)
+    finally:
+        _close(due, c)
+
+
+def test_deploy_reads_back_and_saves_only_when_asked(due, world, scenario, tmp_path, capsys):
+    from jaxauv.cli import main
+    from jaxauv.hil.models import gains_message
+
+    doc = world.gains.to_dict()
+    doc["pitch"]["P"] = 12.5
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps(doc))
+    want = P.gains_crc(gains_message(io.load_gains(path), world.scenario))
+    defaults = P.gains_crc(world.gains_message())
+    assert want != defaults
+    due.drain()
+    assert main(["deploy", str(path), "--port", due.port, "--scenario", scenario]) == 0
+    out = capsys.readouterr().out
+    assert f"0x{want:04X} read back and matching" in out and "not saved" in out
+    due.event("disconnected", 5)
+    # opening the port resets the board: unsaved gains are gone, the compiled-in ones are back
+    ack = _gains_ack(due)
+    assert ack.crc == defaults and not ack.saved
+    assert main(["deploy", str(path), "--port", due.port, "--scenario", scenario, "--save"]) == 0
+    assert "a firmware upload erases saved gains" in capsys.readouterr().out
+    due.event("disconnected", 5)
+    ack = _gains_ack(due)
+    assert ack.crc == want and ack.saved and ack.P[3] == 12.5
+
+
+def test_1200_baud_trap_on_the_due_side(due, world):
     """A 1200-baud open is reported and refused; closing it erases the emulated flash (saved gains)."""
     from jaxauv.hil.deploy import deploy
 
@@ -263,6 +298,6 @@ def test_1200_baud_trap_on_the_due_side(due):
         c.wait(P.Status, 5)
         c.link.send(P.GainsGet(seq=3))
         after = c.wait(P.GainsAck, 2)
-        assert not after.saved and after.crc == defaults.crc != saved.crc
+        assert not after.saved and after.crc == P.gains_crc(world.gains_message()) != saved.crc
     finally:
         _close(due, c)

@@ -55,6 +55,23 @@ def validate(gains, scenario, path: str) -> None:
         raise ConfigError(f"{path}: [controller] output_limit: the firmware takes one limit in (0, 1], got {limit}")
 
 
+def _check_float32(path) -> None:
+    """A gain too large for a float32 names its key (the gains loader would only see an infinity)."""
+    import json
+
+    try:
+        with open(path) as fh:
+            doc = json.load(fh)
+    except (OSError, ValueError):
+        return  # the gains loader reports a missing or malformed file
+    if not isinstance(doc, dict):
+        return
+    for axis, body in doc.items():
+        for k, v in (body.items() if isinstance(body, dict) else ()):
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and abs(v) > 3.4e38:
+                raise ConfigError(f"{path}: {axis}.{k}: {v} does not fit a float32 (the Due's number type)")
+
+
 class DeployError(RuntimeError):
     pass
 
@@ -63,7 +80,7 @@ def deploy(link: Link, msg: P.GainsSet, *, save: bool, out=sys.stdout) -> P.Gain
     """Upload and read back (and save); raises :class:`DeployError` with a one-line reason."""
     # a board that resets on open sends STATUS when it has booted; ask as well, for one that does not
     status = link.wait_for(lambda m: isinstance(m, P.Status), BOOT_TIMEOUT_S / 2)
-    if status is None:
+    if status is None and link.decoder.foreign_version is None:
         link.send(P.GainsGet(seq=link.next_seq("GAINS_GET")))
         status = link.wait_for(lambda m: isinstance(m, P.Status), BOOT_TIMEOUT_S / 2)
     if status is None:
@@ -110,6 +127,7 @@ def run(args) -> int:
 
     path = args.scenario or _builtin_scenario_path()
     vehicle, scenario = io.load_scenario(path)
+    _check_float32(args.gains)
     gains = io.load_gains(args.gains)
     validate(gains, scenario, args.gains)
     msg = gains_message(gains, scenario)

@@ -1,0 +1,130 @@
+"""jaxauv deploy: what is refused before anything is sent, and a firmware of another protocol version."""
+
+import json
+import os
+import threading
+import time
+import tty
+
+import pytest
+
+pytest.importorskip("serial", reason="pyserial is not installed")
+
+from jaxauv import io  # noqa: E402
+from jaxauv.cli import main  # noqa: E402
+from jaxauv.hil import messages as M, protocol as P  # noqa: E402
+from jaxauv.hil.deploy import DeployError, deploy, validate  # noqa: E402
+from jaxauv.hil.link import Link, open_port  # noqa: E402
+from jaxauv.hil.models import gains_message  # noqa: E402
+
+GOOD = json.loads(open(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                    "jaxauv", "data", "recommended_gains.json")).read())
+
+
+def _gains_file(tmp_path, edit, name="g.json"):
+    doc = json.loads(json.dumps(GOOD))
+    edit(doc)
+    path = tmp_path / name
+    path.write_text(json.dumps(doc) if not isinstance(doc, str) else doc)
+    return str(path)
+
+
+# (edit, key the one-line error must name)
+CORPUS = [
+    (lambda d: d["pitch"].__setitem__("D", -1.0), "pitch.D"),
+    (lambda d: d["yaw"].__setitem__("P", -0.5), "yaw.P"),
+    (lambda d: d["sway"].__setitem__("I", -1e-3), "sway.I"),
+    (lambda d: d["heave"].__setitem__("N", 25.0), "heave.N"),  # N Ts = 2.5
+    (lambda d: d["surge"].__setitem__("N", 20.5), "surge.N"),  # N Ts = 2.05
+    (lambda d: d["surge"].__setitem__("N", 0.0), "surge.N"),
+    (lambda d: d.pop("yaw"), "yaw"),
+    (lambda d: d.__setitem__("roll", {"P": 1, "I": 0, "D": 0, "N": 1}), "roll"),
+    (lambda d: d["pitch"].__setitem__("Q", 1.0), "pitch.Q"),
+    (lambda d: d["pitch"].__setitem__("P", "big"), "pitch.P"),
+    (lambda d: d["pitch"].__setitem__("P", 1e39), "pitch.P"),  # not a float32
+]
+
+
+@pytest.mark.parametrize("edit,key", CORPUS)
+def test_bad_gains_exit_2_naming_the_key_and_send_nothing(edit, key, tmp_path, capsys):
+    path = _gains_file(tmp_path, edit)
+    # the port does not exist: had anything been opened or sent the error would be about the port
+    code = main(["deploy", path, "--port", str(tmp_path / "no-such-tty")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1 and path in err and key in err, err
+
+
+def test_non_finite_gain_literal(tmp_path, capsys):
+    path = tmp_path / "nan.json"
+    path.write_text(json.dumps(GOOD).replace('"P": 30.03', '"P": NaN'))
+    assert main(["deploy", str(path), "--port", str(tmp_path / "no-such-tty")]) == 2
+    assert str(path) in capsys.readouterr().err
+
+
+def test_unsupported_controller_options(tmp_path):
+    with open(os.path.join(os.path.dirname(io.__file__), "data", "table4_set1.toml")) as fh:
+        text = fh.read()
+    s = tmp_path / "smooth.toml"
+    s.write_text(text.replace('logic = "hard"', 'logic = "smooth"'))
+    _, scen = io.load_scenario(s)
+    with pytest.raises(io.ConfigError, match=r"\[controller\] logic"):
+        validate(io.recommended_gains(), scen, "g.json")
+    path = _gains_file(tmp_path, lambda d: None)
+    assert main(["deploy", path, "--scenario", str(s), "--port", str(tmp_path / "nope")]) == 2
+
+
+def test_good_gains_pass_validation_and_the_port_is_next(tmp_path, capsys):
+    path = _gains_file(tmp_path, lambda d: None)
+    code = main(["deploy", path, "--port", str(tmp_path / "no-such-tty")])
+    err = capsys.readouterr().err
+    assert code == 2 and "--port" in err and "cannot open" in err
+
+
+def test_refuses_1200_baud(tmp_path, capsys):
+    path = _gains_file(tmp_path, lambda d: None)
+    assert main(["deploy", path, "--port", "loop://", "--baud", "1200"]) == 2
+    assert "1200" in capsys.readouterr().err
+
+
+class _ForeignDue:
+    """A peer on a pty that speaks protocol version 2: it sends STATUS frames nobody here can accept."""
+
+    def __init__(self, version=M.PROTOCOL_VERSION + 1):
+        self.master, slave = os.openpty()
+        tty.setraw(slave)
+        self.path = os.ttyname(slave)
+        os.close(slave)
+        self.version = version
+        self.stop = False
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        end = time.monotonic() + 20
+        while not self.stop and time.monotonic() < end:
+            try:
+                os.write(self.master, P.encode(P.Status(state=0, protocol_version=self.version), version=self.version))
+            except OSError:
+                pass  # nobody has the slave open yet
+            time.sleep(0.05)
+
+    def close(self):
+        self.stop = True
+        self.thread.join(2)
+        os.close(self.master)
+
+
+def test_refuses_a_firmware_of_another_protocol_version():
+    peer = _ForeignDue()
+    link = Link(open_port(peer.path))
+    try:
+        with pytest.raises(DeployError, match="protocol version 2"):
+            deploy(link, gains_message(io.recommended_gains(), io.load_scenario(
+                os.path.join(os.path.dirname(io.__file__), "data", "table4_set1.toml"))[1]), save=False)
+        assert link.decoder.accepted == 0 and link.decoder.reasons["version"] > 0
+        sent = link.sent
+    finally:
+        link.close()
+        peer.close()
+    assert sent == 0  # nothing was sent to a firmware of another version
