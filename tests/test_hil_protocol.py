@@ -263,3 +263,13 @@ def test_core_does_not_import_serial():
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
                        env={**os.environ, "PYTHONPATH": ROOT})
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_protocol_document_lists_the_definition():
+    """hardware/PROTOCOL.md's message table is the definition's (ids, directions, sizes, schema bytes)."""
+    with open(os.path.join(ROOT, "hardware", "PROTOCOL.md")) as fh:
+        doc = fh.read()
+    for m in M.MESSAGES:
+        row = f"| {m.name} | {m.id} | {m.direction} | {m.payload_size} | 0x{m.crc_extra:02X} |"
+        assert row in doc, row
+    assert f"now {M.PROTOCOL_VERSION})" in doc

@@ -54,6 +54,9 @@ MODES = ("tethered", "onboard", "paper-hil")
 STALE_PERIODS = 2
 """SENSORS older than this many periods: zero command, logged fault."""
 BOOT_TIMEOUT_S = 5.0
+SPIN_S = 0.002
+"""The loop polls without sleeping for the last 2 ms before a deadline: a sleeping process on a busy
+machine is woken milliseconds late, a running one is not (1 ms in 100 ms of one core)."""
 """How long to wait for the Due's first frame after opening (the programming port resets the board)."""
 
 RAW_COLUMNS = (["imu_roll_deg", "imu_pitch_deg", "imu_yaw_deg", "imu_p_dps", "imu_q_dps", "imu_r_dps",
@@ -326,11 +329,11 @@ class HostLoop:
                     self._ingest(m)
                 t_start = time.monotonic()
             else:
-                while True:
+                while True:  # sleep in select until just before the deadline, then spin to it
                     left = deadline - time.monotonic()
                     if left <= 0:
                         break
-                    self._pump(left)
+                    self._pump(left - SPIN_S if left > SPIN_S else 0.0)
                 t_start = time.monotonic()
                 self._pump(0.0)
                 self.jitter.append(t_start - deadline)
