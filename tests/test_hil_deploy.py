@@ -128,3 +128,20 @@ def test_refuses_a_firmware_of_another_protocol_version():
         link.close()
         peer.close()
     assert sent == 0  # nothing was sent to a firmware of another version
+
+
+def test_port_auto_finds_the_due_native_port(monkeypatch):
+    from types import SimpleNamespace
+
+    from serial.tools import list_ports
+
+    from jaxauv.hil.link import find_due
+
+    ports = [SimpleNamespace(device="/dev/ttyUSB0", vid=0x0403, pid=0x6001),
+             SimpleNamespace(device="/dev/ttyACM1", vid=0x2341, pid=0x003D),
+             SimpleNamespace(device="/dev/ttyACM2", vid=0x2341, pid=0x003E)]
+    monkeypatch.setattr(list_ports, "comports", lambda: ports)
+    assert find_due() == "/dev/ttyACM2"
+    monkeypatch.setattr(list_ports, "comports", lambda: ports[:2])
+    with pytest.raises(io.ConfigError, match="ttyACM1 is the Due's programming port"):
+        find_due()

@@ -301,3 +301,21 @@ def test_1200_baud_trap_on_the_due_side(due, world):
         assert not after.saved and after.crc == P.gains_crc(world.gains_message()) != saved.crc
     finally:
         _close(due, c)
+
+
+def test_stale_sensors_give_a_zero_command_and_a_fault(world):
+    """SENSORS older than two periods: the host sends zero duties (not its last command) and logs it."""
+    link = Link(serial.serial_for_url("loop://", timeout=0))
+    loop = HostLoop(world, link, mode="tethered", duration=1.0)
+    state, reading = world.measure(world.sensor_state0, world.plant0, 0)
+    loop.sensors = world.sensors_message(reading, seq=1, time_ms=0, flags=0)
+    aux = {"duty": (0.7,) * 7, "flows": np.zeros(7), "meas": None}
+    loop.sensors_at = time.monotonic() - 0.05  # fresh: the estimator and controller run
+    _, _, duty, *_ = loop._tick_tethered(0, world.sensor_state0, world.controller_state0, aux)
+    assert max(duty) > 0 and loop.faults == []
+    loop.sensors_at = time.monotonic() - 0.25  # 2.5 periods old
+    _, _, duty, _, _, fault, _ = loop._tick_tethered(1, world.sensor_state0, world.controller_state0, aux)
+    assert duty == (0.0,) * 7 and fault == 1 and "old: zero command" in loop.faults[-1]["fault"]
+    sent = P.Decoder().feed(link.port.read(4096))
+    assert len(sent) == 2 and max(sent[0].duty) > 0 and sent[1].duty == (0.0,) * 7
+    link.close()

@@ -187,16 +187,21 @@ def _random_message(rng):
 
 
 def _fuzz(n, seed):
-    """Feed n corrupted frames, each followed by a good one; count what comes out."""
+    """Feed n corrupted frames, each followed by a good one; count what comes out.
+
+    The messages come from a pool of 500 random ones (building and encoding
+    them is most of the cost); the mutations are drawn fresh for every frame.
+    """
     rng = random.Random(seed)
+    pool = [(m, P.encode(m)) for m in (_random_message(rng) for _ in range(500))]
     d = P.Decoder()
     wrong = good = 0
     for _ in range(n):
-        msg = _random_message(rng)
-        frame = P.encode(msg)
+        i = rng.randrange(len(pool))
+        msg, frame = pool[i]
         bad = _mutate(rng, frame[:-1])
-        marker = _random_message(rng)
-        out = d.feed(bad + b"\x00" + P.encode(marker))
+        marker, marker_frame = pool[(i + 1 + rng.randrange(len(pool) - 1)) % len(pool)]
+        out = d.feed(bad + b"\x00" + marker_frame)
         # whatever comes out must be an intact message: the marker, or the original when the mutation
         # left its bytes whole between delimiters (e.g. a 0x00 inserted in front of it)
         intact = frame[:-1] in bad.split(b"\x00")

@@ -35,6 +35,7 @@ applied to the commanded flows.
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -264,6 +265,12 @@ class HostLoop:
             self._wait_boot()
             if self.mode == "onboard" and self.send_gains:
                 self._upload_gains()
+            if self.sensors is None:  # the phase of the Due's period
+                got = self.link.wait_for(lambda m: isinstance(m, P.Sensors), 3 * self.period, sink=self._ingest)
+                if got is not None:
+                    self._ingest(got)
+            gc.collect()
+            gc.freeze()  # what is alive now is left alone by the collector: no long pause mid-run
             if self.mode != "paper-hil" and not self._arm():
                 code = 1
             else:
@@ -274,6 +281,7 @@ class HostLoop:
             self._transition("failsafe", str(exc))
             code = 1
         finally:
+            gc.unfreeze()
             for sig, h in old.items():
                 signal.signal(sig, h)
             if not self.link.closed:
@@ -302,13 +310,12 @@ class HostLoop:
         x_dead = float(np.asarray(w.scenario.eta0)[0])
         prev_meas = None
         hand_sp = None
-        # align the ticks just after the Due's SENSORS arrive (both run 10 Hz; the phase is what matters)
+        # ticks 10 ms after the Due's SENSORS arrive (both run 10 Hz; the phase is what matters): the next
+        # such slot from now, so the first command follows the ARM within one period
         if not self.lockstep:
-            self._pump(0.0)
-            first = self.link.wait_for(lambda m: isinstance(m, P.Sensors), 2 * self.period, sink=self._ingest)
-            if first is not None:
-                self._ingest(first)
-            start = (self.sensors_at if first is not None else time.monotonic()) + 0.01
+            now = time.monotonic()
+            phase = self.sensors_at + 0.01 if math.isfinite(self.sensors_at) else now
+            start = phase + max(0, math.ceil((now - phase) / self.period)) * self.period
         else:
             start = time.monotonic()
         self.run_start = start
