@@ -230,7 +230,8 @@ class HostLoop:
         s = self.sensors
         age = now - self.sensors_at
         fault = 0
-        if s is None or age > STALE_PERIODS * self.period:
+        # in lockstep the Due waits for the host: a reading is as fresh as its seq, whatever the clock says
+        if s is None or (not self.lockstep and age > STALE_PERIODS * self.period):
             duty, fault = (0.0,) * M.N_PUMPS, 1
             self.stale_ticks += 1
             self._fault(tick, f"SENSORS {age * 1e3:.0f} ms old: zero command")
@@ -410,7 +411,10 @@ class HostLoop:
                 delivered = delivered + lag * (np.asarray(flows, np.float64) - delivered)
             if csv is not None:
                 csv.write(row, raw)
-            self._status_line(tick)
+            pose = np.degrees(np.asarray(row.eta[0, 4:6]))
+            target = np.degrees(np.asarray(row.setpoint[0, 3:5]))
+            self._status_line(tick, f" | pitch {pose[0]:6.2f} ({target[0]:6.2f}) yaw {pose[1]:6.2f} "
+                                    f"({target[1]:6.2f}) deg")
             if self.state == "failsafe":
                 break
         else:
