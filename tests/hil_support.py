@@ -52,10 +52,23 @@ def world(scenario_path):
     return w
 
 
+def require_pty():
+    """Skip, naming what is missing, where the system has no pseudo-terminals."""
+    import pytest
+
+    try:
+        a, b = os.openpty()
+    except OSError as exc:
+        pytest.skip(f"the emulated Due needs pseudo-terminals: os.openpty() failed ({exc}); mount /dev/pts")
+    os.close(a)
+    os.close(b)
+
+
 class DueProcess:
     """``jaxauv virtual-due`` in a subprocess; its JSON lines collected by a reader thread."""
 
     def __init__(self, scenario, tmp, *extra):
+        require_pty()
         self.proc = subprocess.Popen([sys.executable, "-m", "jaxauv.cli", "virtual-due", "--scenario", scenario,
                                       *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                      env=env(tmp), cwd=ROOT)

@@ -10,6 +10,7 @@ import pytest
 
 pytest.importorskip("serial", reason="pyserial is not installed")
 
+import hil_support as H  # noqa: E402
 from jaxauv import io  # noqa: E402
 from jaxauv.cli import main  # noqa: E402
 from jaxauv.hil import messages as M, protocol as P  # noqa: E402
@@ -62,16 +63,17 @@ def test_non_finite_gain_literal(tmp_path, capsys):
     assert str(path) in capsys.readouterr().err
 
 
-def test_unsupported_controller_options(tmp_path):
+def test_unsupported_controller_options(tmp_path, capsys):
     with open(os.path.join(os.path.dirname(io.__file__), "data", "table4_set1.toml")) as fh:
         text = fh.read()
     s = tmp_path / "smooth.toml"
     s.write_text(text.replace('logic = "hard"', 'logic = "smooth"'))
     _, scen = io.load_scenario(s)
-    with pytest.raises(io.ConfigError, match=r"\[controller\] logic"):
-        validate(io.recommended_gains(), scen, "g.json")
+    with pytest.raises(io.ConfigError, match=r"smooth.toml: \[controller\] logic"):
+        validate(io.recommended_gains(), scen, "g.json", str(s))
     path = _gains_file(tmp_path, lambda d: None)
     assert main(["deploy", path, "--scenario", str(s), "--port", str(tmp_path / "nope")]) == 2
+    assert f"{s}: [controller] logic" in capsys.readouterr().err
 
 
 def test_good_gains_pass_validation_and_the_port_is_next(tmp_path, capsys):
@@ -116,6 +118,7 @@ class _ForeignDue:
 
 
 def test_refuses_a_firmware_of_another_protocol_version():
+    H.require_pty()
     peer = _ForeignDue()
     link = Link(open_port(peer.path))
     try:

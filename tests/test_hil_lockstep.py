@@ -21,7 +21,8 @@ def scenario(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def due(scenario, tmp_path_factory):
-    proc = H.DueProcess(scenario, tmp_path_factory.getbasetemp(), "--lockstep")
+    # compiled-in gains other than the host's: an onboard run flies the host's only if the upload worked
+    proc = H.DueProcess(scenario, tmp_path_factory.getbasetemp(), "--lockstep", "--gains", "paper")
     try:
         proc.wait_port()
         yield proc
@@ -37,12 +38,12 @@ def reference(scenario, due):
     return world, traj
 
 
-def _run(due, world, mode, tmp_path):
+def _run(due, world, mode, tmp_path, **options):
     due.drain()
     start = len(due.log)
     link = Link(open_port(due.port))
     try:
-        loop = HostLoop(world, link, mode=mode, lockstep=True, out_dir=str(tmp_path), port_name=due.port)
+        loop = HostLoop(world, link, mode=mode, lockstep=True, out_dir=str(tmp_path), port_name=due.port, **options)
         code = loop.run()
     finally:
         link.close()
@@ -79,9 +80,10 @@ def test_lockstep_tethered_equals_simulate(due, reference, tmp_path):
 
 
 def test_lockstep_onboard_equals_simulate(due, reference, tmp_path):
-    """The emulated firmware's own estimator and controller (the same functions) fly the same run."""
+    """The emulated firmware's own estimator and controller (the same functions), with the gains the host
+    uploaded (its compiled-in ones are Table VI's), fly the same run."""
     world, traj = reference
-    loop, eta = _run(due, world, "onboard", tmp_path)
+    loop, eta = _run(due, world, "onboard", tmp_path, send_gains=True)  # GAINS_SET, then ARM
     _compare(eta, traj, "onboard")
     # the firmware's estimate (float32 on the wire) is the simulation's measurement
     log = io.read_trajectory_csv(tmp_path / "trajectory.csv")

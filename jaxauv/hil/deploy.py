@@ -31,8 +31,9 @@ REPLY_TIMEOUT_S = 2.0
 BOOT_TIMEOUT_S = 5.0
 
 
-def validate(gains, scenario, path: str) -> None:
-    """Raise ConfigError naming ``path`` and the key when the firmware must not get these gains."""
+def validate(gains, scenario, path: str, scenario_path: str = "scenario") -> None:
+    """Raise ConfigError naming the file (``path`` for the gains, ``scenario_path`` for the controller
+    options) and the key when the firmware must not get these gains."""
     period = float(np.asarray(scenario.control_period))
     for k in "PIDN":
         values = np.asarray(getattr(gains, k), np.float64)
@@ -48,11 +49,11 @@ def validate(gains, scenario, path: str) -> None:
             if abs(v) > 3.0e38:
                 raise ConfigError(f"{path}: {axis}.{k}: {v} does not fit a float32")
     if scenario.logic != "hard":
-        raise ConfigError(f"{path}: [controller] logic: the firmware runs the hard switching logic only, "
+        raise ConfigError(f"{scenario_path}: [controller] logic: the firmware runs the hard switching logic only, "
                           f"got {scenario.logic!r}")
     limit = np.asarray(scenario.output_limit, np.float64).ravel()
     if not (np.all(limit == limit[0]) and 0 < limit[0] <= 1):
-        raise ConfigError(f"{path}: [controller] output_limit: the firmware takes one limit in (0, 1], got {limit}")
+        raise ConfigError(f"{scenario_path}: [controller] output_limit: the firmware takes one limit in (0, 1], got {limit}")
 
 
 def _check_float32(path) -> None:
@@ -129,7 +130,7 @@ def run(args) -> int:
     vehicle, scenario = io.load_scenario(path)
     _check_float32(args.gains)
     gains = io.load_gains(args.gains)
-    validate(gains, scenario, args.gains)
+    validate(gains, scenario, args.gains, str(path))
     msg = gains_message(gains, scenario)
     link = Link(open_port(args.port, args.baud))
     try:

@@ -257,7 +257,6 @@ class HostLoop:
 
     # ------------------------------------------------------------ the run
     def run(self) -> int:
-        w = self.world
         csv = CsvLog(os.path.join(self.out_dir, "trajectory.csv")) if self.out_dir else None
         code = 0
         old = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGTERM, signal.SIGINT)} \
