@@ -315,7 +315,9 @@ def build_parser():
     s.add_argument("--current-mps", nargs=3, type=float, default=[0.0, 0.0, 0.0], metavar=("X", "Y", "Z"),
                    help="known water current, earth frame (default still water)")
     s.add_argument("--window-s", type=float, help="multiple-shooting window length (default 10 s)")
-    from .firmware_export import register as _register_firmware
+    from .hil.cli import register as register_hardware  # hil, virtual-due, deploy
+    register_hardware(sub)
+    from .firmware_export import register as _register_firmware  # export-c, pil
     _EXTRA_HANDLERS.update(_register_firmware(sub))
     return p
 
@@ -326,6 +328,8 @@ def main(argv=None):
 
     handlers = {"simulate": cmd_simulate, "evaluate": cmd_evaluate, "openloop": cmd_openloop, "jets": cmd_jets,
                 "tune": cmd_tune, "identify": cmd_identify, **_EXTRA_HANDLERS}
+    from .hil.cli import handlers as hardware_handlers
+    handlers.update(hardware_handlers())
     try:
         handlers[args.command](args)
     except _Fail as exc:

@@ -154,9 +154,8 @@ def golden_run(vehicle, gains, scenario, key, setpoints, inj):
 
     from .controller import controller_init
     from .dynamics import PlantInput, plant_constants
-    from .firmware import estimator_step, raw_readings
     from .plant import plant_init, plant_substeps
-    from .sensors import draw_noise, perfect_measurement, sensors_init
+    from .sensors import draw_noise, perfect_measurement, sensors_estimate, sensors_init, sensors_measure
     from .simulate import controller_for
 
     ticks = setpoints.shape[0]
@@ -175,22 +174,23 @@ def golden_run(vehicle, gains, scenario, key, setpoints, inj):
         def tick(carry, x):
             plant, ctrl, sens = carry
             sp, noise, inj = x
-            sens, raw = raw_readings(sensors, sens, plant, pipe, noise)
+            sens, raw = sensors_measure(sensors, sens, (plant, pipe), noise=noise)
             ranges = jnp.where(inj["range_nan"], jnp.nan, raw.ranges)
             ranges = jnp.where(inj["range_spike"], sensors.sonars.max_range, ranges)
-            att = raw.attitude
+            att = raw.imu.attitude
             yaw = jnp.where(inj["yaw_0_360"] & (att[2] < 0), att[2] + 2.0 * jnp.pi, att[2])
             att = jnp.stack([att[0], att[1], yaw])
-            raw = eqx.tree_at(lambda r: (r.attitude, r.ranges, r.echo), raw,
+            raw = eqx.tree_at(lambda r: (r.imu.attitude, r.ranges, r.echo), raw,
                               (att, ranges, raw.echo & ~inj["no_echo"]))
-            sens, (meas, info) = estimator_step(sensors, pipe.radius, sens, raw)
+            sens, (meas, info) = sensors_estimate(sensors, sens, raw, pipe)
             sp_c = jnp.where(inj["sp_inf"], jnp.inf, _heading_frame(sp))
             meas_c = jnp.where(inj["meas_nan"], jnp.nan, _heading_frame(meas))
             ctrl, flows = controller_step_(params, ctrl, sp_c, meas_c)
             nxt = plant_substeps(consts, plant, PlantInput(flow_command=flows, current=current), dt,
                                  scenario.substeps)
-            out = dict(raw_attitude=raw.attitude, raw_rates=raw.rates, raw_accel=raw.accel, raw_ranges=raw.ranges,
-                       raw_echo=raw.echo.astype(jnp.uint32), raw_surge=raw.surge[None],
+            out = dict(raw_attitude=raw.imu.attitude, raw_rates=raw.imu.rates, raw_accel=raw.imu.accel,
+                       raw_ranges=raw.ranges,
+                       raw_echo=raw.echo.astype(jnp.uint32), raw_surge=raw.surge.astype(jnp.float32)[None],
                        est_measurement=meas, est_fix=info.fix, est_fix_valid=info.fix_valid.astype(jnp.uint32)[None],
                        est_kalman_mean=sens.kalman.mean.reshape(4), est_kalman_cov=sens.kalman.cov.reshape(8),
                        est_attitude=sens.attitude, est_hampel_last=sens.hampel.last,

@@ -87,40 +87,6 @@ def _golden_result(text):
 
 # ------------------------------------------------------------------------------ Python side, no tools
 
-def test_estimator_split_is_sensors_step(vehicle32):
-    """raw_readings + estimator_step (the wire cut the firmware sits behind) is sensors_step, to the bit."""
-    import jax
-    import jax.numpy as jnp
-
-    from jaxauv import io
-    from jaxauv.firmware import estimator_step, raw_readings
-    from jaxauv.plant import plant_init
-    from jaxauv.sensors import draw_noise, sensors_init, sensors_step
-
-    _, scen = io.load_scenario(resources.files("jaxauv") / "data" / "table4_set1.toml")
-    sens = scen.sensors
-    plant = plant_init(vehicle32, jnp.array([0, 0.05, -0.03, 0.02, 0.1, 3.1]), jnp.array([0.1, 0, 0, 0, 0, 0.2]))
-    noise = draw_noise(sens, jax.random.key(3), (20,))
-
-    def whole(st, n):
-        return sensors_step(sens, st, (plant, scen.pipe), noise=n)
-
-    def split(st, n):
-        st, raw = raw_readings(sens, st, plant, scen.pipe, n)
-        return estimator_step(sens, scen.pipe.radius, st, raw)
-
-    def run(step):
-        st, out = sensors_init(sens, plant, scen.pipe, jax.random.key(0)), []
-        for k in range(20):
-            st, (m, info) = step(st, jax.tree.map(lambda x: x[k], noise))
-            out.append(np.concatenate([np.asarray(m), np.asarray(info.fix), [float(info.fix_valid)]]))
-        return np.stack(out)
-
-    a, b = run(jax.jit(whole)), run(jax.jit(split))
-    assert np.array_equal(a, b)
-    assert np.ptp(a[:, 4]) > 6.0 and np.all(np.abs(a[:, 4]) > 2.9)  # the heading crosses +-pi: the wraps run
-
-
 def test_golden_layout_is_the_c_header():
     """tests and C read the same file: the C structs list the Python fields in order, with their types."""
     from jaxauv.firmware_export import HEADER, RECORD, XLA_EXACT_FLAGS

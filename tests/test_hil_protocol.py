@@ -187,22 +187,28 @@ def _random_message(rng):
 
 
 def _fuzz(n, seed):
-    """Feed n corrupted frames, each followed by a good one; count what comes out."""
+    """Feed n corrupted frames, each followed by a good one; count what comes out.
+
+    The messages come from a pool of 500 random ones (building and encoding
+    them is most of the cost); the mutations are drawn fresh for every frame.
+    """
     rng = random.Random(seed)
+    pool = [(m, P.encode(m)) for m in (_random_message(rng) for _ in range(500))]
     d = P.Decoder()
     wrong = good = 0
     for _ in range(n):
-        msg = _random_message(rng)
-        frame = P.encode(msg)
+        i = rng.randrange(len(pool))
+        msg, frame = pool[i]
         bad = _mutate(rng, frame[:-1])
-        marker = _random_message(rng)
-        out = d.feed(bad + b"\x00" + P.encode(marker))
-        # whatever comes out must be an intact message: the marker, or the original if the mutation
-        # happened to leave the frame's decoded bytes unchanged
+        marker, marker_frame = pool[(i + 1 + rng.randrange(len(pool) - 1)) % len(pool)]
+        out = d.feed(bad + b"\x00" + marker_frame)
+        # whatever comes out must be an intact message: the marker, or the original when the mutation
+        # left its bytes whole between delimiters (e.g. a 0x00 inserted in front of it)
+        intact = frame[:-1] in bad.split(b"\x00")
         for m in out:
             if m == marker:
                 good += 1
-            elif not (m == msg and bad == frame[:-1]):
+            elif not (m == msg and intact):
                 wrong += 1
     return d, wrong, good
 
@@ -262,3 +268,13 @@ def test_core_does_not_import_serial():
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
                        env={**os.environ, "PYTHONPATH": ROOT})
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_protocol_document_lists_the_definition():
+    """hardware/PROTOCOL.md's message table is the definition's (ids, directions, sizes, schema bytes)."""
+    with open(os.path.join(ROOT, "hardware", "PROTOCOL.md")) as fh:
+        doc = fh.read()
+    for m in M.MESSAGES:
+        row = f"| {m.name} | {m.id} | {m.direction} | {m.payload_size} | 0x{m.crc_extra:02X} |"
+        assert row in doc, row
+    assert f"now {M.PROTOCOL_VERSION})" in doc

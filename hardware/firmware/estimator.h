@@ -1,5 +1,5 @@
 /* The onboard estimator: raw BNO055 and sonar readings -> the controller's measurement.
- * The C twin of jaxauv.firmware.estimator_step (estimators "kalman" and "raw"): attitude filter,
+ * The C twin of jaxauv.sensors.sensors_estimate (estimators "kalman" and "raw"): attitude filter,
  * Hampel spike filter, triangulation in earth axes with the IMU attitude, Kalman fusion. */
 #ifndef FW_ESTIMATOR_H
 #define FW_ESTIMATOR_H

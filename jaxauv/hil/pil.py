@@ -162,8 +162,8 @@ def _sensors_frame(seq, raw, range_lsb):
     mm = tuple(int(NO_ECHO) if not e or not np.isfinite(r) else int(min(max(np.rint(r / range_lsb), 0), NO_ECHO - 1))
                for r, e in zip(ranges, echo))
     f = lambda x: tuple(float(v) for v in np.asarray(x, np.float32))  # noqa: E731
-    return P.Sensors(seq=seq, due_time_ms=0, attitude_rad=f(raw.attitude), rates_radps=f(raw.rates),
-                     accel_mps2=f(raw.accel), imu_calibration=0xFF, imu_age_ms=0, range_mm=mm,
+    return P.Sensors(seq=seq, due_time_ms=0, attitude_rad=f(raw.imu.attitude), rates_radps=f(raw.imu.rates),
+                     accel_mps2=f(raw.imu.accel), imu_calibration=0xFF, imu_age_ms=0, range_mm=mm,
                      surge_mps=float(np.float32(raw.surge)), flags=2)
 
 
@@ -181,11 +181,10 @@ def run_pil(vehicle, gains, scenario, seed, workdir, *, failsafe=False, progress
 
     from ..controller import controller_step
     from ..dynamics import PlantInput, plant_constants
-    from ..firmware import estimator_step, raw_readings
     from ..firmware_export import firmware_header, initial_states
     from ..plant import plant_init, plant_substeps
     from ..simulate import Trajectory
-    from ..sensors import draw_noise
+    from ..sensors import draw_noise, sensors_estimate, sensors_measure
     from ..sonar import wall_clearance
 
     header = firmware_header(vehicle, gains, scenario, seed, "pil")
@@ -203,8 +202,8 @@ def run_pil(vehicle, gains, scenario, seed, workdir, *, failsafe=False, progress
 
     @eqx.filter_jit
     def sense(sens, plant, noise_k, ctrl, sp):
-        sens, raw = raw_readings(sensors, sens, plant, pipe, noise_k)
-        sens, (meas, info) = estimator_step(sensors, pipe.radius, sens, raw)
+        sens, raw = sensors_measure(sensors, sens, (plant, pipe), noise=noise_k)
+        sens, (meas, info) = sensors_estimate(sensors, sens, raw, pipe)
         ctrl, flows = controller_step(params, ctrl, sp, meas)
         clearance = wall_clearance(pipe, vehicle.radius, plant.eta, vehicle.length)
         return sens, raw, ctrl, meas, flows, info.fix_valid, clearance
