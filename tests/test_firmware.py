@@ -268,6 +268,36 @@ def test_m3_link_and_gains_under_qemu(tmp_path):
         assert fields["options"] == sum(GAIN_OPTIONS.values())
 
 
+def test_deploy_to_the_m3_firmware(tmp_path, build_dir):
+    """The host's `jaxauv deploy` against the firmware itself (QEMU, UART on a TCP socket): upload,
+    read back, compare the CRC, save."""
+    need("make", "arm-none-eabi-gcc", "qemu-system-arm")
+    import socket
+
+    r = make(f"BUILD={build_dir}", "m3")
+    assert r.returncode == 0, r.stderr
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cmd = ["qemu-system-arm", "-M", "mps2-an385", "-display", "none", "-monitor", "none",
+           "-serial", f"tcp:127.0.0.1:{port},server=on,wait=off", "-kernel", str(build_dir / "m3" / "jaxauv_mps2.elf")]
+    if shutil.which("setpriv"):
+        cmd = ["setpriv", "--pdeathsig", "KILL", *cmd]
+    qemu = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        gains = str(resources.files("jaxauv") / "data" / "paper_gains.json")
+        out = None
+        for _ in range(50):  # the socket opens a moment after QEMU starts
+            out = cli("deploy", gains, "--port", f"socket://127.0.0.1:{port}", "--save", timeout=120)
+            if out.returncode == 0 or "refused" not in (out.stderr + out.stdout).lower():
+                break
+        assert out.returncode == 0, out.stdout + out.stderr
+        assert "read back and matching" in out.stdout and "saved to flash" in out.stdout
+    finally:
+        qemu.kill()
+        qemu.wait(timeout=30)
+
+
 # ------------------------------------------------------------------------------ processor in the loop
 
 @pytest.fixture(scope="session")
