@@ -152,7 +152,7 @@ def golden_run(vehicle, gains, scenario, key, setpoints, inj):
     import jax
     import jax.numpy as jnp
 
-    from .controller import controller_init
+    from .controller import controller_init, controller_step
     from .dynamics import PlantInput, plant_constants
     from .plant import plant_init, plant_substeps
     from .sensors import draw_noise, perfect_measurement, sensors_estimate, sensors_init, sensors_measure
@@ -185,7 +185,7 @@ def golden_run(vehicle, gains, scenario, key, setpoints, inj):
             sens, (meas, info) = sensors_estimate(sensors, sens, raw, pipe)
             sp_c = jnp.where(inj["sp_inf"], jnp.inf, _heading_frame(sp))
             meas_c = jnp.where(inj["meas_nan"], jnp.nan, _heading_frame(meas))
-            ctrl, flows = controller_step_(params, ctrl, sp_c, meas_c)
+            ctrl, flows = controller_step(params, ctrl, sp_c, meas_c)
             nxt = plant_substeps(consts, plant, PlantInput(flow_command=flows, current=current), dt,
                                  scenario.substeps)
             out = dict(raw_attitude=raw.imu.attitude, raw_rates=raw.imu.rates, raw_accel=raw.imu.accel,
@@ -201,7 +201,6 @@ def golden_run(vehicle, gains, scenario, key, setpoints, inj):
 
         return jax.lax.scan(tick, carry0, xs)[1]
 
-    from .controller import controller_step as controller_step_
     dtype = vehicle.mass.dtype
     xs = (jnp.asarray(setpoints, dtype), noise, {k: jnp.asarray(v) for k, v in inj.items()})
     out = run(vehicle, params, sensors, pipe, scenario.current.astype(dtype), scenario.dt.astype(dtype),

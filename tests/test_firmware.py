@@ -63,14 +63,19 @@ def goldens(tmp_path_factory):
         assert a in src
         src = src.replace(a, b)
     (out / "alt.toml").write_text(src)
-    env = dict(os.environ, PYTHONPATH=str(ROOT), **EXACT)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["PYTHONPATH"] = str(ROOT)
     jobs = {"default": [], "alt": ["--scenario", str(out / "alt.toml")]}
+    # the alt run without the flags: export-c must set them itself (in a fresh interpreter)
+    envs = {"default": dict(env, **EXACT), "alt": env}
     procs = {k: subprocess.Popen([sys.executable, "-m", "jaxauv.cli", "export-c", *extra, "--out", str(out / k)],
-                                 cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                 cwd=ROOT, env=envs[k], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for k, extra in jobs.items()}
     for k, p in procs.items():
         _, err = p.communicate(timeout=600)
         assert p.returncode == 0, err
+    for k in jobs:
+        assert json.loads((out / k / "golden.json").read_text())["xla_flags"].split() == EXACT["XLA_FLAGS"].split()
     return {k: out / k for k in jobs}
 
 

@@ -143,7 +143,7 @@ class Link:
             self.log.append((now, m))
 
     def wait(self, pred, timeout=5.0):
-        """The first pending message for which ``pred`` holds (earlier ones are kept in ``skipped``)."""
+        """The first pending message for which ``pred`` holds (the ones before it are dropped; ``log`` keeps all)."""
         deadline = time.monotonic() + timeout
         while True:
             for i, m in enumerate(self.pending):
