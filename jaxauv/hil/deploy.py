@@ -77,8 +77,9 @@ class DeployError(RuntimeError):
     pass
 
 
-def deploy(link: Link, msg: P.GainsSet, *, save: bool, out=sys.stdout) -> P.GainsAck:
+def deploy(link: Link, msg: P.GainsSet, *, save: bool, out=None) -> P.GainsAck:
     """Upload and read back (and save); raises :class:`DeployError` with a one-line reason."""
+    out = sys.stdout if out is None else out
     # a board that resets on open sends STATUS when it has booted; ask as well, for one that does not
     status = link.wait_for(lambda m: isinstance(m, P.Status), BOOT_TIMEOUT_S / 2)
     if status is None and link.decoder.foreign_version is None:

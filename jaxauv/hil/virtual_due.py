@@ -14,7 +14,7 @@ Rules (the firmware's, see hardware/PROTOCOL.md):
 * a stream frame whose seq is not newer than the last one is ignored;
 * no fresh stream frame for 300 ms while armed: pumps off, failsafe,
   latched until the next ARM (the check runs at least every 5 ms and trips
-  at 270 ms, so that even a late wake-up of this process on a busy machine
+  at 250 ms, so that even a late wake-up of this process on a busy machine
   has the pumps off within 300 ms of the last valid frame);
 * the host closing the port (EIO on the master, a pulled cable) while
   armed: pumps off at once, failsafe ``link_lost``;
@@ -57,10 +57,10 @@ from .models import World
 
 COMMAND_TIMEOUT_S = 0.3
 """The rule: pumps off, latched, no later than this after the last fresh stream frame while armed."""
-TRIP_AFTER_S = 0.27
-"""When the emulation trips: 30 ms early, the room a loaded host OS needs to wake this process
-(measured late wake-ups of several ms on a busy 2-core machine); the firmware, with its 1 ms loop,
-trips at the full 300 ms."""
+TRIP_AFTER_S = 0.25
+"""When the emulation trips: 50 ms early, the room a loaded host OS needs to deliver the frame and
+wake this process (at 270 ms a test on a busy shared 2-core machine once measured just over 300 ms);
+the firmware, with its 1 ms loop, can trip at the full 300 ms.  Early is the safe side of the rule."""
 CHECK_EVERY_S = 0.005
 """The loop wakes at least this often while armed."""
 FIRMWARE_VERSION = 1
