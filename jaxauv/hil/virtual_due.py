@@ -59,7 +59,7 @@ COMMAND_TIMEOUT_S = 0.3
 """The rule: pumps off, latched, no later than this after the last fresh stream frame while armed."""
 TRIP_AFTER_S = 0.25
 """When the emulation trips: 50 ms early, the room a loaded host OS needs to deliver the frame and
-wake this process (at 270 ms a test on a busy shared 2-core machine once measured just over 300 ms);
+wake this process (tripping at 295 ms, a test on a busy shared 2-core machine measured 300.4 ms);
 the firmware, with its 1 ms loop, can trip at the full 300 ms.  Early is the safe side of the rule."""
 CHECK_EVERY_S = 0.005
 """The loop wakes at least this often while armed."""
