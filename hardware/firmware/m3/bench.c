@@ -8,6 +8,7 @@
 #include "cmsdk.h"
 #include "controller.h"
 #include "estimator.h"
+#include "fw_math.h"
 #include "golden.h"
 #include "golden_io.h"
 
@@ -112,6 +113,25 @@ int golden_main(void)
         if (c > max_c) max_c = c;
         if (e + c > max_t) max_t = e + c;
     }
+    /* what the pieces cost: mean instructions per call over 512 calls on varied arguments */
+    static volatile float sink;
+    uint32_t piece[5] = {0};
+    for (int which = 0; which < 5; which++) {
+        uint32_t t0 = SYST_CVR;
+        for (int i = 0; i < 512; i++) {
+            float x = 0.001f * (float)(i - 256) + 0.37f, a, b;
+            switch (which) {
+            case 0: fw_sincos(x, &a, &b); sink = a + b; break;
+            case 1: sink = fw_wrap_angle(x * 20.0f); break;
+            case 2: sink = fw_sqrtf(x + 1.0f); break;
+            case 3: sink = x * 1.0001f; break;
+            default: sink = x / 1.0001f; break;
+            }
+        }
+        piece[which] = counts(t0) * INSNS_PER_COUNT / 512u;
+    }
+    float last = sink; /* read back: the stores are not dead */
+    (void)last;
     char line[240], *p = line;
     uint32_t n = h.ticks;
     p = put_s(p, "bench: ");
@@ -122,6 +142,13 @@ int golden_main(void)
     p = put_u(p, (uint32_t)(sum_c * INSNS_PER_COUNT / n)); p = put_s(p, "/"); p = put_u(p, max_c * INSNS_PER_COUNT);
     p = put_s(p, ", both ");
     p = put_u(p, (uint32_t)((sum_e + sum_c) * INSNS_PER_COUNT / n)); p = put_s(p, "/"); p = put_u(p, max_t * INSNS_PER_COUNT);
+    p = put_s(p, "\n");
+    *p = 0;
+    gv_print(line);
+    static const char *names[5] = {"sincos ", ", wrap_angle ", ", sqrtf ", ", fmul ", ", fdiv "};
+    p = line;
+    p = put_s(p, "bench: instructions per call (with the loop's own mul, add and store): ");
+    for (int i = 0; i < 5; i++) { p = put_s(p, names[i]); p = put_u(p, piece[i]); }
     p = put_s(p, "\n");
     *p = 0;
     gv_print(line);
