@@ -67,7 +67,9 @@ class Qemu:
         self.sock_path = os.path.join(workdir, "uart.sock")
         self.log_path = os.path.join(workdir, "qemu.log")
         self._log = open(self.log_path, "wb")
-        cmd = ["qemu-system-arm", "-M", "mps2-an385", "-display", "none", "-monitor", "none",
+        # -icount: the guest's clock counts its own instructions (1 ns each), not the host's time, so a
+        # stall of a busy host cannot stretch the firmware's 300 ms failsafe as the firmware measures it
+        cmd = ["qemu-system-arm", "-M", "mps2-an385", "-display", "none", "-monitor", "none", "-icount", "shift=0",
                "-serial", f"unix:{self.sock_path},server=on,wait=on", "-kernel", elf]
         if shutil.which("setpriv"):  # Linux: QEMU gets SIGKILL when this process dies, however it dies
             cmd = ["setpriv", "--pdeathsig", "KILL", *cmd]
@@ -282,7 +284,7 @@ def _failsafe_check(link, sens, plant, noise, sense, setpoints, ctrl, range_lsb,
     seq = ticks + 100
     trip = None
     start = time.monotonic()
-    while trip is None and time.monotonic() - start < 5.0:
+    while trip is None and time.monotonic() - start < 30.0:  # 300 ms of the guest's instruction clock
         seq += 1
         sens, raw, *_ = sense(sens, plant, k_noise, ctrl, jnp.asarray(setpoints[-1]))
         link.send(_sensors_frame(seq & 0xFFFF, raw, range_lsb))
