@@ -306,6 +306,9 @@ def cmd_identify(args):
     print(f"wrote {args.out} (paste its keys into a scenario's [vehicle] section)")
 
 
+_EXTRA_HANDLERS = {}  # subcommands registered by their own modules
+
+
 def build_parser():
     from .identify import JITTER_FRACTION
     from .vehicle import COEFFICIENT_SETS
@@ -354,6 +357,10 @@ def build_parser():
                         "'# current_mps' line is used when present; a different value here is an error); "
                         "default still water")
     s.add_argument("--window-s", type=float, help="multiple-shooting window length (default 10 s)")
+    from .hil.cli import register as register_hardware  # hil, virtual-due, deploy
+    register_hardware(sub)
+    from .firmware_export import register as _register_firmware  # export-c, pil
+    _EXTRA_HANDLERS.update(_register_firmware(sub))
     return p
 
 
@@ -362,7 +369,9 @@ def main(argv=None):
     from .io import ConfigError
 
     handlers = {"simulate": cmd_simulate, "evaluate": cmd_evaluate, "openloop": cmd_openloop, "jets": cmd_jets,
-                "tune": cmd_tune, "identify": cmd_identify}
+                "tune": cmd_tune, "identify": cmd_identify, **_EXTRA_HANDLERS}
+    from .hil.cli import handlers as hardware_handlers
+    handlers.update(hardware_handlers())
     try:
         handlers[args.command](args)
     except _Fail as exc:

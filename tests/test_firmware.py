@@ -1,0 +1,360 @@
+"""The firmware: the C estimator and controller against the JAX ones (golden vectors), on the host and on
+the Cortex-M3 under QEMU; the M3 image's size; processor in the loop against ``simulate``; the failsafe
+under QEMU.  Each test skips, naming the tool, when the toolchain is missing."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+FW = ROOT / "hardware" / "firmware"
+EXACT = {"XLA_FLAGS": "--xla_backend_optimization_level=0 --xla_cpu_max_isa=AVX"}  # firmware_export.XLA_EXACT_FLAGS
+GOLDEN_LINE = re.compile(r"golden: (\d+) ticks, (\d+) mismatches, max ULP (\d+)")
+
+
+def need(*tools):
+    missing = [t for t in tools if shutil.which(t) is None]
+    if missing:
+        pytest.skip(f"needs {', '.join(missing)} (not installed; .ci/run installs gcc-arm-none-eabi, "
+                    f"libnewlib-arm-none-eabi, qemu-system-arm)")
+
+
+def cli(*args, env=None, timeout=600):
+    return subprocess.run([sys.executable, "-m", "jaxauv.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT), **(env or {})))
+
+
+def make(*args, timeout=300):
+    return subprocess.run(["make", "-s", "-C", str(FW), *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="session")
+def build_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("fwbuild")
+
+
+ALT_OPTIONS = {  # every option the default scenario does not use
+    'estimator = "kalman"': 'estimator = "raw"\nsonar_period_s = 0.2\nattitude_filter = false',
+    'mixer = "desaturate"': 'mixer = "clip"\nform = "ideal"\nanti_windup = false',
+    'actuation = "thrust"': 'actuation = "flow"',
+    "derivative_on_measurement = true": "derivative_on_measurement = false",
+}
+
+
+@pytest.fixture(scope="session")
+def goldens(tmp_path_factory):
+    """Two export-c runs side by side (the two cores): the default scenario and gains, and the same
+    scenario with every other controller and estimator option; 2000 ticks each.  The recommended
+    gains are tuned for the default options: with the others the vehicle drifts to the wall after
+    about 45 s, which leaves the rest of that run to the lost-fix paths."""
+    out = tmp_path_factory.mktemp("golden")
+    src = (resources.files("jaxauv") / "data" / "table4_set1.toml").read_text()
+    for a, b in ALT_OPTIONS.items():
+        assert a in src
+        src = src.replace(a, b)
+    (out / "alt.toml").write_text(src)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["PYTHONPATH"] = str(ROOT)
+    jobs = {"default": [], "alt": ["--scenario", str(out / "alt.toml")]}
+    # the alt run without the flags: export-c must set them itself (in a fresh interpreter)
+    envs = {"default": dict(env, **EXACT), "alt": env}
+    procs = {k: subprocess.Popen([sys.executable, "-m", "jaxauv.cli", "export-c", *extra, "--out", str(out / k)],
+                                 cwd=ROOT, env=envs[k], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for k, extra in jobs.items()}
+    for k, p in procs.items():
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err
+    for k in jobs:
+        assert json.loads((out / k / "golden.json").read_text())["xla_flags"].split() == EXACT["XLA_FLAGS"].split()
+    return {k: out / k for k in jobs}
+
+
+@pytest.fixture(scope="session")
+def golden(goldens):
+    return goldens["default"]
+
+
+def _golden_result(text):
+    m = GOLDEN_LINE.search(text)
+    assert m, text
+    return tuple(int(x) for x in m.groups())
+
+
+# ------------------------------------------------------------------------------ Python side, no tools
+
+def test_golden_layout_is_the_c_header():
+    """tests and C read the same file: the C structs list the Python fields in order, with their types."""
+    from jaxauv.firmware_export import HEADER, RECORD, XLA_EXACT_FLAGS
+
+    assert EXACT["XLA_FLAGS"].split() == list(XLA_EXACT_FLAGS)
+    text = (FW / "test" / "golden.h").read_text()
+    ctype = {"f": "float", "u": "uint32_t", "i": "int32_t"}
+    for name, fields in (("golden_header_t", HEADER), ("golden_record_t", RECORD)):
+        body = re.search(r"typedef struct \{([^}]*)\} " + name, text).group(1)
+        got = re.findall(r"(\w+) (\w+)(?:\[(\d+)\])?;", body)
+        assert got == [(ctype[k], n, str(c) if c > 1 else "") for n, c, k in fields]
+
+
+def test_export_c_refuses_what_the_firmware_lacks(tmp_path, monkeypatch, capsys):
+    from jaxauv.cli import main
+
+    monkeypatch.setenv("XLA_FLAGS", EXACT["XLA_FLAGS"])  # no fresh interpreter: it fails before computing
+    src = (resources.files("jaxauv") / "data" / "table4_set1.toml").read_text()
+    bad = tmp_path / "smooth.toml"
+    bad.write_text(src.replace('logic = "hard"', 'logic = "smooth"'))
+    assert main(["export-c", "--scenario", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "smooth.toml" in err and "logic" in err and len(err.strip().splitlines()) == 1
+    assert main(["export-c", "--ticks", "10", "--out", str(tmp_path / "o")]) == 2
+    assert "--ticks" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_golden_run_reaches_every_branch(golden):
+    """The vectors exercise saturation, the yaw wrap, lost fixes and non-finite inputs (else 0 mismatches says little)."""
+    from jaxauv.firmware_export import HEADER, RECORD, _dtype
+
+    s = json.loads((golden / "golden.json").read_text())
+    assert s["ticks"] >= 2000 and s["xla_flags"]
+    blob = (golden / "golden.bin").read_bytes()
+    hd = _dtype(HEADER)
+    rec = np.frombuffer(blob[hd.itemsize:], _dtype(RECORD))
+    assert len(rec) == s["ticks"]
+    cmd, integ = rec["ctl_command"], rec["ctl_integrator"]
+    saturated = np.abs(cmd) >= 1.0
+    assert saturated.sum() > 500
+    # anti-windup: on some saturated ticks an integrator with a non-zero gain is frozen
+    frozen = saturated[1:] & (np.diff(integ, axis=0) == 0) & (np.arange(5) != 2)
+    assert frozen.sum() > 20
+    assert s["yaw_wrap_crossings"] >= 4 and s["fix_invalid_ticks"] > 100
+    assert s["faults"] == s["nonfinite_controller_inputs"] > 10
+    assert not np.all(np.isfinite(rec["raw_ranges"])) and np.any(rec["raw_attitude"][:, 2] > np.pi)
+    assert np.all(np.isfinite(rec["ctl_flows"])) and np.all(rec["ctl_flows"] >= 0)
+
+
+def test_committed_gains_header_is_current(golden):
+    """hardware/firmware/generated/jaxauv_gains.h is what export-c writes for the defaults (regenerate if not)."""
+    committed = (FW / "generated" / "jaxauv_gains.h").read_text()
+    assert committed == (golden / "jaxauv_gains.h").read_text(), \
+        "stale: jaxauv export-c --out DIR, then copy DIR/jaxauv_gains.h to hardware/firmware/generated/"
+
+
+# ------------------------------------------------------------------------------ host C
+
+def test_c_units(build_dir):
+    need("make", "cc")
+    r = make(f"BUILD={build_dir}", "unit")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert re.search(r"unit: (\d+) checks, 0 failed", r.stdout)
+    # the C encoder's frame decodes in the Python codec
+    from jaxauv.hil import protocol as P
+
+    frame = bytes.fromhex(re.search(r"frame:([0-9a-f]+)", r.stdout).group(1))
+    dec = P.Decoder()
+    (msg,) = dec.feed(frame)
+    assert isinstance(msg, P.Actuators) and msg.seq == 77 and msg.armed and msg.faults == 3
+    assert msg.duty == (0.0, 0.25, 0.5, 1.0, 0.0, 0.125, 0.75) and msg.measurement[4] == -3.0
+
+
+@pytest.mark.parametrize("which", ["default", "alt"])
+def test_host_golden_bit_exact(goldens, build_dir, which):
+    need("make", "cc")
+    r = make(f"BUILD={build_dir}", "test-golden", f"GOLDEN={goldens[which]}")
+    print(which, r.stdout)
+    assert _golden_result(r.stdout) == (2000, 0, 0), r.stdout + r.stderr
+    assert r.returncode == 0
+
+
+def test_host_golden_sees_a_one_ulp_change(golden, build_dir, tmp_path):
+    """The replay is not blind: one flow of one tick moved by one ULP is a mismatch of 1 ULP."""
+    need("make", "cc")
+    from jaxauv.firmware_export import HEADER, RECORD, _dtype
+
+    blob = bytearray((golden / "golden.bin").read_bytes())
+    hd, rd = _dtype(HEADER), _dtype(RECORD)
+    flows = np.frombuffer(bytes(blob[hd.itemsize:]), rd)["ctl_flows"]
+    k, j = np.argwhere(flows[1000:] > 0)[0] + (1000, 0)
+    off = hd.itemsize + k * rd.itemsize + rd.fields["ctl_flows"][1] + 4 * j
+    v = np.frombuffer(bytes(blob[off:off + 4]), "<f4")[0]
+    assert v == flows[k, j] > 0
+    blob[off:off + 4] = np.nextafter(v, np.float32(1.0)).astype("<f4").tobytes()
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "golden.bin").write_bytes(bytes(blob))
+    r = make(f"BUILD={build_dir}", "test-golden", f"GOLDEN={bad}")
+    assert r.returncode != 0 and _golden_result(r.stdout) == (2000, 1, 1)
+
+
+# ------------------------------------------------------------------------------ Cortex-M3
+
+def test_m3_image_fits(build_dir):
+    need("make", "arm-none-eabi-gcc")
+    r = make(f"BUILD={build_dir}", "m3")
+    assert r.returncode == 0, r.stdout + r.stderr
+    text, data, bss = (int(x) for x in r.stdout.strip().splitlines()[-1].split()[:3])
+    print(f"m3 image: text {text} B, data {data} B, bss {bss} B")
+    assert text + data <= 64 * 1024  # flash target
+    assert data + bss <= 96 * 1024   # the Due's SRAM
+    assert text > 4000  # the core is in it, not stubbed out
+
+
+@pytest.mark.parametrize("which", ["default", "alt"])
+def test_m3_golden_under_qemu(goldens, build_dir, which):
+    need("make", "arm-none-eabi-gcc", "qemu-system-arm")
+    r = make(f"BUILD={build_dir}", "m3-golden", f"GOLDEN={goldens[which]}")
+    print(which, r.stdout)
+    assert _golden_result(r.stdout) == (2000, 0, 0), r.stdout + r.stderr
+
+
+def test_m3_instructions_per_step(golden, build_dir):
+    """Instructions per estimator + controller step on the M3 (QEMU -icount); a regression bound, printed."""
+    need("make", "arm-none-eabi-gcc", "qemu-system-arm")
+    r = make(f"BUILD={build_dir}", "m3-bench", f"GOLDEN={golden}")
+    m = re.search(r"estimator (\d+)/(\d+), controller (\d+)/(\d+), both (\d+)/(\d+)", r.stdout)
+    assert m, r.stdout + r.stderr
+    est, _, ctl, _, both, worst = (int(x) for x in m.groups())
+    print(r.stdout.strip(), f"-> {both / 84:.0f} us at 84 MHz and 1 cycle per instruction")
+    assert est > 2000 and ctl > 2000 and abs(both - est - ctl) <= 40
+    assert worst < 30000  # 26k measured: a regression bound
+
+
+def test_m3_link_and_gains_under_qemu(tmp_path):
+    """The board image over its UART: boot state, gains read back and set (CRC as the Python codec
+    computes it), refused while armed or unstable, saved only with the right CRC; bad frames counted."""
+    need("make", "arm-none-eabi-gcc", "qemu-system-arm")
+    from jaxauv.hil import protocol as P
+    from jaxauv.hil.messages import CAUSE, GAIN_OPTIONS, MODE, NAK_REASON, STATE, PROTOCOL_VERSION
+    from jaxauv.hil.pil import Link, Qemu, build_image
+
+    elf, _ = build_image((FW / "generated" / "jaxauv_gains.h").read_text(), str(tmp_path))
+    with Qemu(elf, str(tmp_path)) as q:
+        link = Link(q.sock)
+        boot = link.wait(lambda m: isinstance(m, P.Status), timeout=20)
+        assert (boot.state, boot.cause, boot.protocol_version) == (STATE["disarmed"], CAUSE["boot"], PROTOCOL_VERSION)
+        link.send(P.GainsGet(seq=1))
+        ack = link.wait(lambda m: isinstance(m, P.GainsAck))
+        rec = json.loads((resources.files("jaxauv") / "data" / "recommended_gains.json").read_text())
+        assert ack.P == tuple(float(np.float32(rec[a]["P"])) for a in ("surge", "sway", "heave", "pitch", "yaw"))
+        fields = {k: getattr(ack, k) for k in ("P", "I", "D", "N", "period_s", "output_limit", "options")}
+        assert ack.crc == P.gains_crc(P.GainsSet(seq=0, **fields)) == boot.gains_crc and not ack.saved
+        new = P.GainsSet(seq=2, **dict(fields, P=(1.0, 2.0, 3.0, 4.0, 5.0)))
+        link.send(new)
+        ack = link.wait(lambda m: isinstance(m, P.GainsAck))
+        assert ack.P == (1.0, 2.0, 3.0, 4.0, 5.0) and ack.crc == P.gains_crc(new) and not ack.saved
+        link.send(P.GainsSet(seq=3, **dict(fields, N=(30.0,) * 5)))  # N Ts = 3: unstable filter
+        nak = link.wait(lambda m: isinstance(m, P.Nak))
+        assert (nak.refused_seq, nak.reason) == (3, NAK_REASON["invalid_value"])
+        link.send(P.GainsSave(seq=4, crc=(ack.crc + 1) & 0xFFFF))
+        assert link.wait(lambda m: isinstance(m, P.Nak)).reason == NAK_REASON["crc_mismatch"]
+        link.send(P.GainsSave(seq=5, crc=ack.crc))
+        saved = link.wait(lambda m: isinstance(m, P.GainsAck))
+        assert saved.saved and saved.crc == ack.crc
+        link.send(P.Arm(seq=6, mode=MODE["onboard"]))
+        assert link.wait(lambda m: isinstance(m, P.Status)).state == STATE["armed"]
+        link.send(new)
+        assert link.wait(lambda m: isinstance(m, P.Nak)).reason == NAK_REASON["wrong_state"]
+        frame = bytearray(P.encode(P.GainsGet(seq=7)))
+        frame[2] ^= 0x10  # a flipped bit
+        q.sock.sendall(bytes(frame) + P.encode(P.GainsGet(seq=8), version=PROTOCOL_VERSION + 1))
+        link.send(P.GainsGet(seq=9))
+        status = link.wait(lambda m: isinstance(m, P.Status) and m.accepted >= 8)
+        assert status.rejected == 2 and status.state == STATE["armed"]
+        # the default scenario's options: anti-windup, derivative on measurement, desaturate, thrust, parallel
+        assert fields["options"] == sum(GAIN_OPTIONS.values())
+
+
+def test_deploy_to_the_m3_firmware(tmp_path, build_dir):
+    """The host's `jaxauv deploy` against the firmware itself (QEMU, UART on a TCP socket): upload,
+    read back, compare the CRC, save."""
+    need("make", "arm-none-eabi-gcc", "qemu-system-arm")
+    import socket
+
+    r = make(f"BUILD={build_dir}", "m3")
+    assert r.returncode == 0, r.stderr
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cmd = ["qemu-system-arm", "-M", "mps2-an385", "-display", "none", "-monitor", "none",
+           "-serial", f"tcp:127.0.0.1:{port},server=on,wait=off", "-kernel", str(build_dir / "m3" / "jaxauv_mps2.elf")]
+    if shutil.which("setpriv"):
+        cmd = ["setpriv", "--pdeathsig", "KILL", *cmd]
+    qemu = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        gains = str(resources.files("jaxauv") / "data" / "paper_gains.json")
+        out = None
+        for _ in range(50):  # the socket opens a moment after QEMU starts
+            out = cli("deploy", gains, "--port", f"socket://127.0.0.1:{port}", "--save", timeout=120)
+            if out.returncode == 0 or "refused" not in (out.stderr + out.stdout).lower():
+                break
+        assert out.returncode == 0, out.stdout + out.stderr
+        assert "read back and matching" in out.stdout and "saved to flash" in out.stdout
+    finally:
+        qemu.kill()
+        qemu.wait(timeout=30)
+
+
+# ------------------------------------------------------------------------------ processor in the loop
+
+@pytest.fixture(scope="session")
+def pil_run(tmp_path_factory):
+    """30 s of the default scenario with the firmware in the loop, then the failsafe check; and simulate."""
+    need("make", "arm-none-eabi-gcc", "qemu-system-arm")
+    out = tmp_path_factory.mktemp("pil")
+    scen = out / "s30.toml"
+    src = (resources.files("jaxauv") / "data" / "table4_set1.toml").read_text()
+    scen.write_text(src.replace("duration_s = 60.0", "duration_s = 30.0"))
+    env = dict(os.environ, PYTHONPATH=str(ROOT), **EXACT)
+    runs = [subprocess.Popen([sys.executable, "-m", "jaxauv.cli", *args], cwd=ROOT, env=env, text=True,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+            for args in (("pil", "--duration", "30", "--failsafe", "--out", str(out / "pil")),
+                         ("simulate", "--scenario", str(scen), "--out", str(out / "sim")))]
+    try:
+        for p in runs:  # side by side: the two cores
+            _, err = p.communicate(timeout=600)
+            assert p.returncode == 0, err[-3000:]
+    finally:
+        for p in runs:  # the pil run owns a QEMU: never leave it behind
+            if p.poll() is None:
+                p.kill()
+                p.wait(timeout=30)
+    return out
+
+
+def test_pil_equals_simulate(pil_run):
+    from jaxauv import io
+
+    pil = io.read_trajectory_csv(pil_run / "pil" / "trajectory.csv")
+    sim = io.read_trajectory_csv(pil_run / "sim" / "trajectory.csv")
+    assert len(pil["t_s"]) == len(sim["t_s"]) == 300
+    dpos = max(np.max(np.abs(pil[c] - sim[c])) for c in ("x_m", "y_m", "z_m"))
+    dang = max(np.max(np.abs(pil[c] - sim[c])) for c in ("roll_deg", "pitch_deg", "yaw_deg"))
+    stats = json.loads((pil_run / "pil" / "pil.json").read_text())
+    print(f"pil vs simulate over 30 s: {dpos:.3g} m, {dang:.3g} deg; {stats}")
+    assert dpos <= 1e-4 and dang <= 1e-3
+    assert np.ptp(sim["y_m"]) > 0.05  # the vehicle moved: the comparison is of a real manoeuvre
+    assert stats["firmware_vs_jax_measurement_max_abs"] == 0.0  # onboard estimate: the JAX one, to the bit
+    pm = json.loads((pil_run / "pil" / "metrics.json").read_text())
+    sm = json.loads((pil_run / "sim" / "metrics.json").read_text())
+    for axis in ("sway", "heave", "pitch", "yaw"):
+        for k in ("rise_time_s", "overshoot_pct"):
+            if sm[axis] and sm[axis][k] is not None:
+                assert pm[axis][k] == pytest.approx(sm[axis][k], rel=1e-3, abs=1e-3)
+
+
+def test_failsafe_under_qemu(pil_run):
+    """Stream stopped: pumps off within 300 ms of the firmware's clock, latched until ARM."""
+    fs = json.loads((pil_run / "pil" / "pil.json").read_text())["failsafe"]
+    print(fs)
+    assert fs["tripped"] and fs["latency_ms"] <= 300
+    assert fs["latency_ms"] >= 250  # it waits the timeout out: no trip on a live stream
+    assert fs["pumps_off_after_trip"] and fs["latched_with_stream_back"] and fs["rearmed_by_arm"]
