@@ -15,7 +15,7 @@ from jaxauv import cli
 from jaxauv.dynamics import PlantInput, energy, plant_constants
 from jaxauv.evaluate import contact_warning, run_metrics
 from jaxauv.io import ConfigError, load_scenario, load_tuning, recommended_gains
-from jaxauv.plant import near_wall, pipe_substeps, plant_init
+from jaxauv.plant import near_wall, pipe_substeps, plant_init, plant_step
 from jaxauv.vehicle import make_vehicle
 from jaxauv.wall import contact_wrench, describe_place, hull_reach, make_wall, wall_constants
 from jaxauv.dynamics import _trig
@@ -347,14 +347,13 @@ def test_smooth_plant_gradient_is_finite_at_rest_and_matches_finite_differences(
     def final_z(stiffness, y0):
         w = wall_constants(make_wall(stiffness=stiffness), 0.2, v, smooth=True)
         x = plant_init(v, jnp.stack([0.0, y0, 0.0, 0.0, 0.0, 0.0]), jnp.asarray([0.05, 0.1, 0.0, 0.0, 0.0, 0.1]))
-        x, rec = pipe_substeps(k, x, inputs, jnp.float64(0.01), 10, w)
-        return x.eta[1] + rec.force
+        return plant_step(k, x, inputs, jnp.float64(0.01), w).eta[1]  # one RK4 step with the wall
 
     grad = jax.jit(jax.grad(final_z, argnums=(0, 1)))
-    for y0 in (0.0, 0.145):  # on the axis (at rest there in y) and pressing into the wall
+    for y0 in (0.0, 0.152):  # on the axis (at rest there in y) and pressing into the wall
         g = [float(x) for x in grad(2000.0, y0)]
         assert all(np.isfinite(g))
-    fd = [(float(final_z(2000.0 + 1.0, 0.145)) - float(final_z(2000.0 - 1.0, 0.145))) / 2.0,
-          (float(final_z(2000.0, 0.145 + 1e-6)) - float(final_z(2000.0, 0.145 - 1e-6))) / 2e-6]
-    np.testing.assert_allclose(g, fd, rtol=1e-4)
-    assert abs(g[0]) > 1e-6  # the wall matters there
+    fd = [(float(final_z(2000.0 + 1.0, 0.152)) - float(final_z(2000.0 - 1.0, 0.152))) / 2.0,
+          (float(final_z(2000.0, 0.152 + 1e-7)) - float(final_z(2000.0, 0.152 - 1e-7))) / 2e-7]
+    np.testing.assert_allclose(g, fd, rtol=1e-5)
+    assert g[0] < 0  # a stiffer wall pushes the hull back more (d y / d k ~ d dt^2 / 2 m)
