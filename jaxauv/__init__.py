@@ -10,6 +10,7 @@ from .metrics import StepInfo, step_info
 from .sensors import Sensors, make_sensors
 from .sonar import Pipe, SonarArray, make_pipe, paper_sonars, triangulate, wall_distances
 from .io import ConfigError, load_gains, load_scenario, paper_gains, recommended_gains, save_gains
+from .wall import Wall, make_wall
 
 __all__ = [
     "AXES", "COEFFICIENT_SETS", "Controller", "ControllerState", "Gains", "Hydro", "Jets", "PlantInput",
@@ -18,5 +19,6 @@ __all__ = [
     "make_scenario", "make_vehicle", "paper_vehicle", "rollout", "simulate", "simulate_batch", "StepInfo", "step_info",
     "Pipe", "Sensors", "SonarArray", "make_pipe", "make_sensors", "paper_sonars", "triangulate", "wall_distances",
     "ConfigError", "load_gains", "load_scenario", "paper_gains", "recommended_gains", "save_gains",
+    "Wall", "make_wall",
 ]
 __version__ = "0.1.0"
