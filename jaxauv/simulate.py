@@ -85,9 +85,11 @@ def make_scenario(setpoint=(0.0, 0.0, 0.0, 0.0, 0.0), *, current=(0.0, 0.0, 0.0)
     The default 0.8 m pipe is the built-in Table IV scenarios': the Table IV
     poses (0.1 m offsets, 10 deg pitch, 5 deg yaw) put the 1.15 m hull's nose
     0.25 m off the axis and its surface 0.30 m, so a 0.6 m pipe is the least
-    they fit, and 0.8 m leaves room for overshoot (docs/model.md, "Pipe wall contact").  Setpoints (every row of a schedule) and the initial
-    pose are refused with ``ValueError`` if the hull of ``vehicle`` (default:
-    the paper's, 1.15 m long, 0.05 m radius) would reach beyond the wall there.
+    they fit, and 0.8 m leaves room for overshoot (docs/model.md, "Pipe wall
+    contact").  Setpoints (every row of a schedule) and the initial pose are
+    refused with ``ValueError`` naming the keys if the hull of ``vehicle``
+    (default: the paper's, 1.15 m long, 0.05 m radius) would reach beyond the
+    wall there.
     """
     if not (np.isfinite(duration) and duration > 0):
         raise ValueError(f"simulation.duration_s must be finite and > 0, got {duration}")
