@@ -248,6 +248,17 @@ def test_fuzz_bit_flips(msg, data):
     assert out == [] and d.accepted == 0 and d.rejected >= 1
 
 
+@settings(max_examples=300, deadline=None)
+@given(messages(), messages(), st.data())
+def test_fuzz_truncated_frame_then_a_good_one(msg, after, data):
+    """A frame cut short (the line dropped its tail) is rejected and the next frame still decodes."""
+    frame = P.encode(msg)[:-1]
+    cut = data.draw(st.integers(1, len(frame) - 1))
+    d = P.Decoder()
+    assert d.feed(frame[:cut] + b"\x00" + P.encode(after)) == [after]
+    assert d.rejected == 1 and d.accepted == 1
+
+
 def test_generated_header_is_current():
     path = os.path.join(ROOT, gen_header.DEFAULT_PATH)
     with open(path) as fh:
