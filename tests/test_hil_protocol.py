@@ -289,3 +289,63 @@ def test_protocol_document_lists_the_definition():
         row = f"| {m.name} | {m.id} | {m.direction} | {m.payload_size} | 0x{m.crc_extra:02X} |"
         assert row in doc, row
     assert f"now {M.PROTOCOL_VERSION})" in doc
+
+
+_C_PROGRAM = r"""
+#include <stdio.h>
+#include "jaxauv_protocol.h"
+static void frame(uint8_t id, uint8_t len, uint8_t extra, uint16_t seq, const uint8_t *payload)
+{
+    uint8_t buf[JAXAUV_MAX_FRAME];
+    buf[0] = JAXAUV_PROTOCOL_VERSION; buf[1] = id; jaxauv_put_u16(buf + 2, seq); buf[4] = len;
+    memcpy(buf + JAXAUV_HEADER_SIZE, payload, len);
+    uint16_t crc = jaxauv_crc16(jaxauv_crc16_byte(0xFFFFu, extra), buf, JAXAUV_HEADER_SIZE + (uint32_t)len);
+    jaxauv_put_u16(buf + JAXAUV_HEADER_SIZE + len, crc);
+    for (uint32_t i = 0; i < JAXAUV_HEADER_SIZE + (uint32_t)len + 2u; ++i) printf("%02x", buf[i]);
+    printf("\n");
+}
+int main(void)
+{
+    uint8_t p[JAXAUV_MAX_PAYLOAD];
+    jaxauv_command_t c = {0};
+    c.seq = 0x1234u; c.armed = 1u;
+    for (int i = 0; i < 7; ++i) c.duty[i] = 0.125f * (float)i;
+    jaxauv_command_pack(&c, p);
+    frame(JAXAUV_MSG_COMMAND_ID, JAXAUV_MSG_COMMAND_LEN, JAXAUV_MSG_COMMAND_CRC_EXTRA, c.seq, p);
+    jaxauv_sensors_t s = {0};
+    s.seq = 7u; s.due_time_ms = 123456u; s.attitude_rad[1] = -0.5f; s.rates_radps[2] = 0.25f;
+    s.accel_mps2[0] = 9.5f; s.imu_calibration = 0xFFu; s.imu_age_ms = 3u; s.range_mm[0] = 150u;
+    s.range_mm[1] = JAXAUV_NO_ECHO; s.range_mm[2] = 2000u; s.surge_mps = 0.0625f; s.flags = 6u;
+    jaxauv_sensors_pack(&s, p);
+    frame(JAXAUV_MSG_SENSORS_ID, JAXAUV_MSG_SENSORS_LEN, JAXAUV_MSG_SENSORS_CRC_EXTRA, s.seq, p);
+    jaxauv_sensors_t back;
+    jaxauv_sensors_unpack(p, 7u, &back);
+    int same = back.seq == 7u && back.due_time_ms == s.due_time_ms && back.attitude_rad[1] == s.attitude_rad[1]
+        && back.range_mm[1] == JAXAUV_NO_ECHO && back.surge_mps == s.surge_mps && back.flags == s.flags;
+    printf("%d %d\n", jaxauv_sensors_valid(&back), same);
+    return 0;
+}
+"""
+
+
+def test_generated_header_agrees_with_the_codec(tmp_path):
+    """C built on the generated header frames COMMAND and SENSORS byte for byte as encode() does."""
+    import shutil
+
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        pytest.skip("no C compiler (cc or gcc) on PATH")
+    src = tmp_path / "t.c"
+    src.write_text(_C_PROGRAM)
+    exe = tmp_path / "t"
+    subprocess.run([cc, "-std=c11", "-Wall", "-Wextra", "-Werror", "-Wdouble-promotion", "-pedantic",
+                    "-I", os.path.join(ROOT, "hardware", "firmware", "include"), str(src), "-o", str(exe)],
+                   check=True, capture_output=True, timeout=60)
+    lines = subprocess.run([str(exe)], check=True, capture_output=True, text=True, timeout=10).stdout.split()
+    cmd = P.Command(seq=0x1234, armed=True, duty=tuple(0.125 * i for i in range(7)))
+    sens = P.Sensors(seq=7, due_time_ms=123456, attitude_rad=(0.0, -0.5, 0.0), rates_radps=(0.0, 0.0, 0.25),
+                     accel_mps2=(9.5, 0.0, 0.0), imu_calibration=0xFF, imu_age_ms=3, range_mm=(150, M.NO_ECHO, 2000),
+                     surge_mps=0.0625, flags=6)
+    assert lines[0] == cobs.decode(P.encode(cmd)[:-1]).hex()
+    assert lines[1] == cobs.decode(P.encode(sens)[:-1]).hex()
+    assert lines[2:] == ["1", "1"]
