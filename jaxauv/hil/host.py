@@ -55,9 +55,10 @@ MODES = ("tethered", "onboard", "paper-hil")
 STALE_PERIODS = 2
 """SENSORS older than this many periods: zero command, logged fault."""
 BOOT_TIMEOUT_S = 5.0
-SPIN_S = 0.002
-"""The loop polls without sleeping for the last 2 ms before a deadline: a sleeping process on a busy
-machine is woken milliseconds late, a running one is not (1 ms in 100 ms of one core)."""
+SPIN_S = 0.005
+"""The loop polls without sleeping for the last 5 ms before a deadline: a sleeping process on a busy
+machine is woken milliseconds late, a running one is not (5 % of one core; with 2 ms a 2-minute soak
+on a loaded 2-core machine had a tick jitter p99 of 2.4 ms)."""
 """How long to wait for the Due's first frame after opening (the programming port resets the board)."""
 
 RAW_COLUMNS = (["imu_roll_deg", "imu_pitch_deg", "imu_yaw_deg", "imu_p_dps", "imu_q_dps", "imu_r_dps",
