@@ -319,3 +319,26 @@ def test_stale_sensors_give_a_zero_command_and_a_fault(world):
     sent = P.Decoder().feed(link.port.read(4096))
     assert len(sent) == 2 and max(sent[0].duty) > 0 and sent[1].duty == (0.0,) * 7
     link.close()
+
+
+def test_firmware_rules_without_io(world):
+    """The emulated firmware's state machine alone: gains refused while armed or out of range, and the
+    watchdog running from the ARM even before any command arrives."""
+    from jaxauv.hil.virtual_due import Firmware
+
+    fw, d = Firmware(world), P.Decoder()
+    assert fw.state == "disarmed" and fw.cause == "boot"
+    good = world.gains_message()
+    (nak,), _, _ = fw.handle(dataclasses.replace(good, N=(30.0,) * 5), 0.0, d)  # N Ts = 3
+    assert isinstance(nak, P.Nak) and nak.reason == M.NAK_REASON["invalid_value"]
+    (ack,), _, _ = fw.handle(dataclasses.replace(good, P=(1.0,) * 5), 0.0, d)
+    assert isinstance(ack, P.GainsAck) and ack.P == (1.0,) * 5 and not ack.saved
+    fw.handle(P.Arm(seq=1, mode=M.MODE["tethered"]), 1.0, d)
+    (nak,), _, _ = fw.handle(good, 1.01, d)
+    assert nak.reason == M.NAK_REASON["wrong_state"]
+    assert fw.check(1.0 + TRIP_AFTER_S - 0.001) is None and not fw.pumps_on
+    ev = fw.check(1.0 + TRIP_AFTER_S)
+    assert ev["cause"] == "command_timeout" and fw.state == "failsafe"
+    # latched: a fresh command now is refused
+    (nak,), _, stepped = fw.handle(P.Command(seq=5, armed=True, duty=(0.5,) * 7), 1.5, d)
+    assert nak.reason == M.NAK_REASON["wrong_state"] and not stepped and fw.duty == (0.0,) * 7
