@@ -132,6 +132,8 @@ class LogData:
     """(N-1,) logged duration of each tick [s] (None: all ``period``)."""
     current: np.ndarray | None = None
     """(3,) water current the log records (earth frame) [m/s], or None when it records none."""
+    wall_force: np.ndarray | None = None
+    """(N,) peak pipe-wall contact force over each tick [N] (None: the log records none)."""
 
     def tick_durations(self) -> np.ndarray:
         n = self.states.shape[0] - 1
@@ -186,12 +188,27 @@ def log_data(columns, *, source="log") -> LogData:
     states[:, 9:12] = np.radians(states[:, 9:12])
     flows = np.stack([col[c] for c in _FLOW_COLUMNS], axis=1) * 1e-3
     current = None if "current_mps" not in columns else np.asarray(columns["current_mps"], np.float64).reshape(3)
-    return LogData(states=states, flows=flows, period=period, source=source, steps=steps, current=current)
+    wall = None if "wall_force_n" not in columns else np.asarray(columns["wall_force_n"], np.float64).ravel()
+    if wall is not None and wall.size != n:
+        raise ValueError(f"{source}: wall_force_n: {wall.size} values, t_s has {n}")
+    return LogData(states=states, flows=flows, period=period, source=source, steps=steps, current=current,
+                   wall_force=wall)
 
 
 def gaps(log: LogData) -> np.ndarray:
     """Indices k of the ticks k -> k+1 longer than the jitter allows (no fit window spans them)."""
     return np.flatnonzero(log.tick_durations() > (1.0 + JITTER_FRACTION) * log.period)
+
+
+def wall_ticks(log: LogData) -> np.ndarray:
+    """Indices k of the ticks k -> k+1 in which the pipe wall pushed the hull (no fit window spans them).
+
+    The replay models the water's forces only; a tick with a wall contact force
+    would be fitted as hydrodynamics, so it ends a window like a gap does.
+    """
+    if log.wall_force is None:
+        return np.zeros(0, int)
+    return np.flatnonzero(np.asarray(log.wall_force[:-1]) > 0.0)
 
 
 def noise_levels(states) -> np.ndarray:
@@ -472,6 +489,7 @@ def fit_coefficients(logs, vehicle: Vehicle, *, names=tuple(TABLE_II_NAMES), geo
         "noise": [dict(zip(CHANNELS, _file_units(s))) for s in noise_info],
         "current_mps": [[float(c) for c in cur] for cur in currents],
         "gaps": {lg.source: [int(k) for k in gaps(lg)] for lg in logs if gaps(lg).size},
+        "wall_contact_ticks": {lg.source: int(wall_ticks(lg).size) for lg in logs if wall_ticks(lg).size},
     }
     return values, info
 
@@ -510,7 +528,8 @@ def _windows(logs, vehicle, window_s, dt, noise, currents):
         noise_info.append(s)
         durations = lg.tick_durations()
         cmd = commanded_flows(lg.flows, vehicle, period, dt, durations)
-        bounds = np.concatenate([[0], gaps(lg) + 1, [lg.states.shape[0]]])
+        breaks = np.union1d(gaps(lg), wall_ticks(lg))
+        bounds = np.concatenate([[0], breaks + 1, [lg.states.shape[0]]])
         count = 0
         for lo, hi in zip(bounds[:-1], bounds[1:]):
             for a in range(lo, hi - steps + 1, steps):
@@ -525,8 +544,8 @@ def _windows(logs, vehicle, window_s, dt, noise, currents):
             raise ValueError(f"{lg.source}: t_s: {lg.states.shape[0]} samples, shorter than one window of "
                              f"{steps} samples ({window_s} s)")
         if count == 0:
-            raise ValueError(f"{lg.source}: t_s: no stretch of {steps} samples ({window_s} s) without a gap; "
-                             f"a log needs at least one whole window")
+            raise ValueError(f"{lg.source}: t_s: no stretch of {steps} samples ({window_s} s) without a gap "
+                             f"or a wall contact (wall_force_n > 0); a log needs at least one whole window")
     weight = [1.0] * len(obs)
     while len(obs) % _CHUNK:
         obs.append(np.zeros_like(obs[0]))

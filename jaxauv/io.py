@@ -466,7 +466,8 @@ def save_gains(gains: Gains, path) -> None:
 CSV_COLUMNS = (["t_s", "x_m", "y_m", "z_m", "roll_deg", "pitch_deg", "yaw_deg", "u_mps", "v_mps", "w_mps",
                 "p_dps", "q_dps", "r_dps"] + [f"Q{i}_lps" for i in range(1, 8)]
                + ["surge_sp_mps", "sway_sp_m", "heave_sp_m", "pitch_sp_deg", "yaw_sp_deg"]
-               + ["meas_surge_mps", "meas_sway_m", "meas_heave_m", "meas_pitch_deg", "meas_yaw_deg"])
+               + ["meas_surge_mps", "meas_sway_m", "meas_heave_m", "meas_pitch_deg", "meas_yaw_deg"]
+               + ["wall_force_n"])
 #: The columns every trajectory.csv has had; later ones (the measurements) are optional when reading.
 REQUIRED_COLUMNS = CSV_COLUMNS[:20]
 
@@ -478,7 +479,8 @@ def trajectory_table(traj) -> np.ndarray:
     meas = np.asarray(traj.measurement, np.float64)
     cols = [eta[:, :3], np.degrees(eta[:, 3:]), nu[:, :3],
             np.degrees(nu[:, 3:]), np.asarray(traj.pump_flows, np.float64) * 1e3,
-            sp[:, :3], np.degrees(sp[:, 3:]), meas[:, :3], np.degrees(meas[:, 3:])]
+            sp[:, :3], np.degrees(sp[:, 3:]), meas[:, :3], np.degrees(meas[:, 3:]),
+            np.asarray(traj.contact_force, np.float64).reshape(-1, 1)]
     return np.concatenate(cols, axis=1)
 
 

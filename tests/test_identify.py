@@ -249,3 +249,27 @@ def test_fit_jet_geometry_recovers_planted_geometry(x64):
     got = [params[k] for k in identify.GEOMETRY_KEYS]
     np.testing.assert_allclose(got, planted, rtol=1e-6)
     assert history[-1][1] < 1e-12 < history[0][1]
+
+
+def test_wall_contact_ticks_end_fit_windows(x64):
+    """A tick where the pipe wall pushed the hull is not hydrodynamics: no fit window spans it."""
+    n, period = 61, 0.1
+    states = np.zeros((n, 12))
+    states[:, 6] = 0.01 * np.arange(n)  # any smooth surge, the windows' content does not matter here
+    cols = {name: states[:, i] for i, name in enumerate(identify.CHANNELS)}
+    cols.update({f"Q{i}_lps": np.zeros(n) for i in range(1, 8)})
+    cols["t_s"] = period * np.arange(n)
+    force = np.zeros(n)
+    force[25] = 1.5  # the wall pushed during tick 25 -> 26
+    vehicle = jaxauv.paper_vehicle()
+    free = identify.log_data(cols, source="free.csv")
+    touched = identify.log_data({**cols, "wall_force_n": force}, source="touched.csv")
+    assert identify.wall_ticks(free).size == 0 and identify.wall_ticks(touched).tolist() == [25]
+
+    def windows(lg):
+        data, _, steps = identify._windows([lg], vehicle, 1.0, 0.05, np.ones(12), [np.zeros(3)])
+        return int(np.sum(np.asarray(data[4]))), steps
+
+    # 61 samples in windows of 10: 6 without the contact; with it, 0..25 holds 2 and 26..60 holds 3
+    assert windows(free) == (6, 10)
+    assert windows(touched) == (5, 10)
