@@ -312,6 +312,8 @@ def build_parser():
     s.add_argument("--current-mps", nargs=3, type=float, default=[0.0, 0.0, 0.0], metavar=("X", "Y", "Z"),
                    help="known water current, earth frame (default still water)")
     s.add_argument("--window-s", type=float, help="multiple-shooting window length (default 10 s)")
+    from .robustness.cli import register as register_robustness
+    register_robustness(sub)
     return p
 
 
@@ -322,7 +324,7 @@ def main(argv=None):
     handlers = {"simulate": cmd_simulate, "evaluate": cmd_evaluate, "openloop": cmd_openloop, "jets": cmd_jets,
                 "tune": cmd_tune, "identify": cmd_identify}
     try:
-        handlers[args.command](args)
+        handlers.get(args.command, getattr(args, "handler", None))(args)
     except _Fail as exc:
         print(f"jaxauv: error: {exc}", file=sys.stderr)
         return exc.code

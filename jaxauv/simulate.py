@@ -31,7 +31,7 @@ class Scenario(eqx.Module):
     setpoint: jax.Array
     """(5,) or (ticks, 5) setpoints in AXES order [m/s, m, m, rad, rad]."""
     current: jax.Array
-    """(3,) water velocity in the earth frame [m/s]."""
+    """(3,) or (ticks, 3) water velocity in the earth frame [m/s], held over each control period."""
     eta0: jax.Array
     """(6,) initial position [m] and attitude [rad]."""
     nu0: jax.Array
@@ -46,6 +46,8 @@ class Scenario(eqx.Module):
     """The pipe the vehicle is in (its wall clearance is tracked)."""
     sensors: Sensors | None = None
     """The sensor chain, or None for perfect sensing."""
+    pump_gain: jax.Array | None = None
+    """(7,) delivered / commanded flow of each pump [-] (1 healthy, 0 stuck off); None is all healthy."""
     ticks: int = eqx.field(static=True, default=600)
     """Number of control periods."""
     substeps: int = eqx.field(static=True, default=10)
@@ -62,6 +64,8 @@ class Scenario(eqx.Module):
         check_field("environment.current_mps", self.current, unit="m/s")
         check_field("setpoint", self.setpoint, unit="SI")
         check_field("initial", self.eta0, unit="SI")
+        if self.pump_gain is not None:
+            check_field("pump_gain", self.pump_gain, unit="-", nonnegative=True)
         if self.ticks < 1 or self.substeps < 1:
             raise ValueError(f"simulation needs ticks >= 1 and substeps >= 1, got {self.ticks}, {self.substeps}")
 
@@ -167,7 +171,7 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
     consts = plant_constants(vehicle)  # hoisted out of the time loop
     dtype = vehicle.mass.dtype
     setpoints = jnp.broadcast_to(scenario.setpoint.astype(dtype), (scenario.ticks, 5))
-    current = scenario.current.astype(dtype)
+    currents = jnp.broadcast_to(scenario.current.astype(dtype), (scenario.ticks, 3))
     dt = scenario.dt.astype(dtype)
 
     pipe = scenario.pipe
@@ -180,14 +184,15 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
             carry = jax.tree.map(lambda x: jnp.where(cut, jax.lax.stop_gradient(x), x)
                                  if jnp.issubdtype(x.dtype, jnp.inexact) else x, carry)
         plant, ctrl, sens = carry
-        sp, noise, _ = xs
+        sp, noise, _, current = xs
         if sensors is None:
             meas, fix_valid = perfect_measurement(plant), jnp.ones((), bool)
         else:
             sens, (meas, info) = sensors_step(sensors, sens, (plant, pipe), noise=noise)
             fix_valid = info.fix_valid
         ctrl, flows = controller_step(params, ctrl, sp, meas)
-        nxt = plant_substeps(consts, plant, PlantInput(flow_command=flows, current=current), dt,
+        delivered = flows if scenario.pump_gain is None else flows * scenario.pump_gain.astype(dtype)
+        nxt = plant_substeps(consts, plant, PlantInput(flow_command=delivered, current=current), dt,
                              scenario.substeps, vectorised=vectorised)
         clearance = wall_clearance(pipe, hull_radius, plant.eta, length)
         out = (plant.eta, plant.nu, meas, ctrl.command, flows, plant.flows, clearance, fix_valid)
@@ -204,7 +209,7 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
         meas0 = perfect_measurement(plant0)  # the first estimate is the declared start
     ctrl0 = controller_init(params, meas0)
     (_, ctrl, _), (eta, nu, meas, cmd, flows, pump, clearance, fix_valid) = jax.lax.scan(
-        tick, (plant0, ctrl0, sens0), (setpoints, keys, jnp.arange(scenario.ticks)))
+        tick, (plant0, ctrl0, sens0), (setpoints, keys, jnp.arange(scenario.ticks), currents))
     t = jnp.arange(scenario.ticks, dtype=dtype) * scenario.control_period.astype(dtype)
     return Trajectory(t=t, eta=eta, nu=nu, setpoint=setpoints, measurement=meas, command=cmd,
                       flows=flows, pump_flows=pump, wall_clearance=clearance, fix_valid=fix_valid,

@@ -1,0 +1,158 @@
+"""Worst case by gradients: projected ascent on the uncertain parameters, verified on the hard logic.
+
+The search runs on the smooth surrogate of the closed loop (smooth switching
+logic, sensor rounding off; the same noise realisation as the run it starts
+from) and maximises a smooth wall-contact margin, ``-softmin_t(clearance)``
+(a log-sum-exp of width ``temperature``).  The continuous parameters are
+scaled to [0, 1] over their support (log scale for ``log_uniform``; a normal's
+support is its cut at mean +- NORMAL_CUT std); each optax Adam step is followed
+by the box projection (a clip).  Discrete quantities (``choice``, stuck-off
+pumps) stay at the starting run's values.  Starts: the worst Monte Carlo runs
+and the box corner the rank correlations point to.  Every end point (and the
+best point of each path) is then run on the hard logic with the quantised
+sensors, and only that figure is reported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..sensors import without_quantisation
+from ..simulate import rollout
+from .perturb import Base, perturb
+from .stats import spearman
+from .study import Merged, Study
+
+
+def _continuous(study: Study):
+    """Columns with a bounded continuous support: (index, low, high, log) arrays."""
+    idx, lo, hi, log = [], [], [], []
+    for q, s in study.spread.slices():
+        b = q.bounds()
+        if b is None:
+            continue
+        idx += list(range(s.start, s.stop))
+        lo += list(np.asarray(b[0], float))
+        hi += list(np.asarray(b[1], float))
+        log += [q.distribution == "log_uniform"] * q.size
+    return np.array(idx, int), np.array(lo), np.array(hi), np.array(log, bool)
+
+
+def _si_scale(study: Study) -> np.ndarray:
+    scale = np.ones(study.spread.dims)
+    for q, s in study.spread.slices():
+        if q.name.endswith("_deg") or q.name.endswith("_dps"):
+            scale[s] = math.pi / 180.0
+    return scale
+
+
+def smooth_base(base: Base) -> Base:
+    sc = base.scenario
+    sensors = None if sc.sensors is None else without_quantisation(sc.sensors)
+    return base._replace(scenario=dataclasses.replace(sc, logic="smooth", sensors=sensors))
+
+
+def gradient_worst_case(study: Study, merged: Merged, *, pool: int | None = None, starts: int = 4,
+                        steps: int = 20, learning_rate: float = 0.1, temperature: float = 1e-3) -> dict:
+    """Search for the smallest wall clearance; returns the report's ``worst_case`` entry.
+
+    ``pool``: how many Monte Carlo runs (the first ones, in design order) the
+    starts are taken from (default all).  Rollout counts: the Monte Carlo
+    worst needs the runs up to the one that found it; the gradient search
+    needs its pool, ``starts * steps`` gradient evaluations (one forward and
+    one backward pass each) and its hard-logic checks.
+    """
+    import optax
+
+    from .sampling import design
+
+    idx, lo, hi, log = _continuous(study)
+    if idx.size == 0:
+        return {"skipped": "no continuous uncertain quantity to search over"}
+    n_have = int(merged.have.sum())
+    pool = n_have if pool is None else min(pool, n_have)
+    rows = np.flatnonzero(merged.have)[:pool]
+    clr = merged.column("min_wall_clearance_m")
+    order = rows[np.argsort(np.where(np.isfinite(clr[rows]), clr[rows], np.inf), kind="stable")]
+    picks = [int(i) for i in order[:max(1, starts - 1)]]
+    values = merged.values[picks]
+    noise = np.array([int(design(study.spread, study.spec.n_base, i, i + 1)[3][0]) for i in picks])
+    # the corner the rank correlations point to (lower clearance), from the worst run's discrete values and noise
+    rho = spearman(merged.values[rows][:, idx], clr[rows])
+    rho = np.nan_to_num(rho)
+    corner = values[0].copy()
+    corner[idx] = np.where(rho < 0, hi, np.where(rho > 0, lo, 0.5 * (lo + hi)))
+    values = np.concatenate([values, corner[None]])
+    noise = np.concatenate([noise, noise[:1]])
+
+    def to_unit(v):
+        v = np.clip(v[:, idx], lo, hi)
+        return np.where(log, (np.log(v) - np.log(lo)) / (np.log(hi) - np.log(lo)), (v - lo) / (hi - lo))
+
+    jlo, jhi, jlog = (jnp.asarray(a, study.spec.dtype) for a in (lo, hi, log.astype(float)))
+    scale = jnp.asarray(_si_scale(study), study.spec.dtype)
+    jidx = jnp.asarray(idx)
+    base = smooth_base(study.base)
+
+    def from_unit(s):
+        lin = jlo + s * (jhi - jlo)
+        geo = jnp.exp(jnp.log(jlo) + s * (jnp.log(jhi) - jnp.log(jlo)))
+        return jnp.where(jlog > 0, geo, lin)
+
+    def margin(s, fixed, z):
+        x = fixed.at[jidx].set(from_unit(s)) * scale
+        key = jax.random.fold_in(study.root_key, z)
+        k_sensors, k_turbulence = jax.random.split(key)
+        vehicle, scenario = perturb(base, study.layout, x, k_turbulence)
+        traj = rollout(vehicle, base.gains, scenario, key=k_sensors if scenario.sensors is not None else None,
+                       vectorised=True)
+        c = traj.wall_clearance
+        return temperature * jax.nn.logsumexp(-c / temperature)  # smooth max of -clearance
+
+    grad_fn = jax.jit(jax.vmap(jax.value_and_grad(margin)))
+    opt = optax.adam(learning_rate)
+    s = jnp.asarray(to_unit(values), study.spec.dtype)
+    fixed = jnp.asarray(values, study.spec.dtype)
+    z = jnp.asarray(noise, jnp.int32)
+    state = opt.init(s)
+    best_s, best_m = s, jnp.full(s.shape[0], -jnp.inf, s.dtype)
+    history = []
+    for _ in range(steps):
+        m, g = grad_fn(s, fixed, z)
+        better = m > best_m
+        best_m = jnp.where(better, m, best_m)
+        best_s = jnp.where(better[:, None], s, best_s)
+        history.append(np.asarray(m).tolist())
+        upd, state = opt.update(-g, state, s)  # ascent
+        s = jnp.clip(optax.apply_updates(s, upd), 0.0, 1.0)  # projection onto the box
+    candidates_s = np.concatenate([np.asarray(best_s), np.asarray(s)])
+    cand = np.concatenate([values, values])
+    unit = candidates_s
+    vals = np.where(log, np.exp(np.log(lo) + unit * (np.log(hi) - np.log(lo))), lo + unit * (hi - lo))
+    cand[:, idx] = vals
+    cnoise = np.concatenate([noise, noise])
+    metrics, _ = study.evaluate(cand, cnoise)  # the hard logic, quantised sensors
+    hard = metrics[:, study.metric_names.index("min_wall_clearance_m")]
+    j = int(np.nanargmin(hard))
+    mc_rows = np.flatnonzero(merged.have)
+    mc_clr = np.where(np.isfinite(clr[mc_rows]), clr[mc_rows], np.inf)
+    mc_worst = int(mc_rows[np.argmin(mc_clr)])
+    cols = study.spread.columns()
+    return {
+        "method": (f"optax Adam (lr {learning_rate}) with box projection on {idx.size} continuous parameters, "
+                   f"{len(values)} starts x {steps} steps on the smooth surrogate; margin = softmax_t(-clearance), "
+                   f"width {temperature} m; end and best points verified on the hard logic"),
+        "gradient": {"min_wall_clearance_m": float(hard[j]), "inputs": dict(zip(cols, cand[j].tolist())),
+                     "noise_index": int(cnoise[j]), "rollouts": int(pool + len(values) * steps + len(cand)),
+                     "pool": int(pool), "gradient_evaluations": int(len(values) * steps),
+                     "hard_checks": int(len(cand)), "smooth_margin_history_m": history,
+                     "hard_clearance_of_candidates_m": hard.tolist()},
+        "monte_carlo": {"min_wall_clearance_m": float(clr[mc_worst]), "run": mc_worst,
+                        "rollouts": int(np.searchsorted(mc_rows, mc_worst) + 1), "runs_total": int(len(mc_rows)),
+                        "inputs": dict(zip(cols, merged.values[mc_worst].tolist()))},
+    }
