@@ -276,7 +276,21 @@ def test_ou_current_statistics():
 # ---------------------------------------------------------------- compiled study
 
 @pytest.fixture(scope="module")
-def study_files(tmp_path_factory):
+def compile_cache(tmp_path_factory):
+    """A persistent compilation cache for this module: the Dask workers load the study's executable from it."""
+    keys = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+            "jax_persistent_cache_min_entry_size_bytes")
+    old = {k: getattr(jax.config, k) for k in keys}
+    jax.config.update(keys[0], str(tmp_path_factory.mktemp("xla_cache")))
+    jax.config.update(keys[1], 0.0)
+    jax.config.update(keys[2], 0)
+    yield
+    for k, v in old.items():
+        jax.config.update(k, v)
+
+
+@pytest.fixture(scope="module")
+def study_files(tmp_path_factory, compile_cache):
     d = tmp_path_factory.mktemp("robust")
     (d / "s.toml").write_text(SCENARIO)
     (d / "u.toml").write_text(SPREAD)
@@ -367,7 +381,7 @@ def test_gradient_worst_case_climbs_and_is_verified_on_the_hard_logic(uninterrup
     from jaxauv.robustness.worst import gradient_worst_case
 
     study, merged = uninterrupted
-    wc = gradient_worst_case(study, merged, pool=4, starts=2, steps=3, learning_rate=0.2)
+    wc = gradient_worst_case(study, merged, pool=4, starts=2, steps=3, learning_rate=0.1)
     g = wc["gradient"]
     hist = np.array(g["smooth_margin_history_m"])  # (steps, starts)
     assert hist.shape == (3, 2) and np.all(np.isfinite(hist))

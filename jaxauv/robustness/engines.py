@@ -99,6 +99,11 @@ class Dask:
                 from ..io import ConfigError
                 raise ConfigError(f"--scheduler: {scheduler!r}: expected local:W with W >= 1")
             env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=1", "OMP_NUM_THREADS": "1"}
+            import jax
+            cache = jax.config.jax_compilation_cache_dir
+            if cache:  # the workers load what this process compiled instead of compiling it again each
+                env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                           JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
             env.update(worker_env or {})
             self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                         dashboard_address=None, env=env, silence_logs=40)

@@ -355,6 +355,19 @@ def scenario_nominal(scenario_doc: dict) -> dict:
             if v is not None and not isinstance(v, (str, bool)):
                 out[f"{section}.{k}"] = v
     vdoc = scenario_doc.get("vehicle", {})
+    # keys the loader derives when the file leaves them out: the same defaults here
+    from ..jets import paper_jets
+    jets = paper_jets()
+    out.setdefault("vehicle.A_1_m2", float(np.asarray(jets.area)[0]))
+    out.setdefault("vehicle.A_7_m2", float(np.asarray(jets.area)[6]))
+    out.setdefault("vehicle.L_J_m", float(np.asarray(jets.lever)))
+    if "vehicle.inertia_kgm2" not in out:
+        m, length = float(out["vehicle.mass_kg"]), float(out["vehicle.length_m"])
+        r2 = float(out["vehicle.frontal_area_m2"]) / math.pi
+        iy = m * (3 * r2 + length**2) / 12.0
+        out["vehicle.inertia_kgm2"] = [0.5 * m * r2, iy, iy]
+    out.setdefault("sensors.mount_offsets_m", [[0.0] * 3] * 3)
+    out.setdefault("sensors.angle_errors_deg", [0.0] * 3)
     name = vdoc.get("coefficients", "paper")
     for k in TABLE_II_NAMES:
         if vdoc.get(k) is None and name in COEFFICIENT_SETS:

@@ -90,27 +90,32 @@ def gradient_worst_case(study: Study, merged: Merged, *, pool: int | None = None
     values = np.concatenate([values, corner[None]])
     noise = np.concatenate([noise, noise[:1]])
 
+    # log-scaled columns work on log(value); the others keep a dummy 1 there, so no log of a value <= 0
+    # is ever formed (a NaN in the unused branch of a where would poison its gradient)
+    llo, lhi = np.log(np.where(log, lo, 1.0)), np.log(np.where(log, hi, 2.0))
+
     def to_unit(v):
         v = np.clip(v[:, idx], lo, hi)
-        return np.where(log, (np.log(v) - np.log(lo)) / (np.log(hi) - np.log(lo)), (v - lo) / (hi - lo))
+        return np.where(log, (np.log(np.where(log, v, 1.0)) - llo) / (lhi - llo), (v - lo) / (hi - lo))
 
-    jlo, jhi, jlog = (jnp.asarray(a, study.spec.dtype) for a in (lo, hi, log.astype(float)))
+    def from_unit_np(u):
+        return np.where(log, np.exp(llo + u * (lhi - llo)), lo + u * (hi - lo))
+
+    jlo, jhi, jllo, jlhi, jlog = (jnp.asarray(a, study.spec.dtype) for a in (lo, hi, llo, lhi, log.astype(float)))
     scale = jnp.asarray(_si_scale(study), study.spec.dtype)
     jidx = jnp.asarray(idx)
     base = smooth_base(study.base)
 
     def from_unit(s):
-        lin = jlo + s * (jhi - jlo)
-        geo = jnp.exp(jnp.log(jlo) + s * (jnp.log(jhi) - jnp.log(jlo)))
-        return jnp.where(jlog > 0, geo, lin)
+        return jnp.where(jlog > 0, jnp.exp(jllo + s * (jlhi - jllo)), jlo + s * (jhi - jlo))
 
     def margin(s, fixed, z):
         x = fixed.at[jidx].set(from_unit(s)) * scale
         key = jax.random.fold_in(study.root_key, z)
         k_sensors, k_turbulence = jax.random.split(key)
         vehicle, scenario = perturb(base, study.layout, x, k_turbulence)
-        traj = rollout(vehicle, base.gains, scenario, key=k_sensors if scenario.sensors is not None else None,
-                       vectorised=True)
+        # the array layout: its gradient compiles several times faster than the batched one's
+        traj = rollout(vehicle, base.gains, scenario, key=k_sensors if scenario.sensors is not None else None)
         c = traj.wall_clearance
         return temperature * jax.nn.logsumexp(-c / temperature)  # smooth max of -clearance
 
@@ -132,9 +137,7 @@ def gradient_worst_case(study: Study, merged: Merged, *, pool: int | None = None
         s = jnp.clip(optax.apply_updates(s, upd), 0.0, 1.0)  # projection onto the box
     candidates_s = np.concatenate([np.asarray(best_s), np.asarray(s)])
     cand = np.concatenate([values, values])
-    unit = candidates_s
-    vals = np.where(log, np.exp(np.log(lo) + unit * (np.log(hi) - np.log(lo))), lo + unit * (hi - lo))
-    cand[:, idx] = vals
+    cand[:, idx] = from_unit_np(candidates_s)
     cnoise = np.concatenate([noise, noise])
     metrics, _ = study.evaluate(cand, cnoise)  # the hard logic, quantised sensors
     hard = metrics[:, study.metric_names.index("min_wall_clearance_m")]
