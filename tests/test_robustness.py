@@ -352,6 +352,7 @@ def test_resume_equals_uninterrupted_and_outputs(uninterrupted, study_files, cap
     with pytest.raises(ConfigError, match="spec_hash"):
         run_study(other, out, resume=True, progress=False)
     summary = report.summarise(study, resumed, engine="test")
+    pytest.importorskip("pyarrow", reason="samples.parquet needs pyarrow (pip install 'jaxauv[robustness]')")
     paths = report.write_outputs(out, study, resumed, summary)
     import pyarrow.parquet as pq
     t = pq.read_table(os.path.join(out, "samples.parquet"))

@@ -175,8 +175,11 @@ def format_table(summary: dict) -> str:
 
 
 def write_parquet(path, study: Study, merged: Merged) -> None:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:  # pragma: no cover - an optional dependency
+        raise RuntimeError("samples.parquet needs pyarrow: pip install 'jaxauv[robustness]'") from None
 
     from ..io import atomic_write
 

@@ -114,7 +114,7 @@ def gradient_worst_case(study: Study, merged: Merged, *, pool: int | None = None
         key = jax.random.fold_in(study.root_key, z)
         k_sensors, k_turbulence = jax.random.split(key)
         vehicle, scenario = perturb(base, study.layout, x, k_turbulence)
-        # the array layout: its gradient compiles several times faster than the batched one's
+        # the array layout: its gradient compiles faster than the batched one's
         traj = rollout(vehicle, base.gains, scenario, key=k_sensors if scenario.sensors is not None else None)
         c = traj.wall_clearance
         return temperature * jax.nn.logsumexp(-c / temperature)  # smooth max of -clearance

@@ -1,0 +1,128 @@
+"""Benchmark: robustness-study throughput in-process and on a 2-worker local Dask cluster, and peak memory.
+
+    python experiments/bench_robustness.py [--samples 2048] [--chunk 256] [--workers 2] [--duration 60] [--json]
+
+The study is the Table IV set-1 closed loop (60 s, sensors on, -0.05 m/s
+current) over ``experiments/spreads/table2.toml``.  Each engine first runs a
+warm-up chunk (the compile: reported as ``compile_s``), then the timed study
+of ``--samples`` runs into a fresh directory (files written, as a real study
+does).  Figures:
+
+* ``runs_per_s``: runs / wall time of the timed study, per engine;
+* ``plant_steps_per_s``: runs/s x plant steps per run (the closed loop with
+  the sensor chain, controller, perturbation and metrics included);
+* ``peak_rss_mb``: the largest resident set of the driver (in-process) and of
+  any worker (Dask), from ``getrusage``;
+* ``extrapolated_1e5_s``: 1e5 runs at the measured rate plus one compile.
+
+The in-process engine uses ``--host-devices`` XLA CPU devices (default: the
+core count), set before JAX starts.  Same samples on both engines; their
+metrics are checked equal to the bit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _args(argv):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--samples", type=int, default=2048)
+    p.add_argument("--chunk", type=int, default=256)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--host-devices", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--duration", type=float, default=60.0)
+    p.add_argument("--spread", default=os.path.join(HERE, "spreads", "table2.toml"))
+    p.add_argument("--skip-dask", action="store_true")
+    p.add_argument("--json", action="store_true")
+    return p.parse_args(argv)
+
+
+def _rss_mb():
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def main(argv=None):
+    args = _args(argv)
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={args.host_devices}").strip()
+    from importlib import resources
+
+    import jax
+    import numpy as np
+
+    import jaxauv
+    from jaxauv.robustness.engines import Dask, InProcess
+    from jaxauv.robustness.study import get_study, run_study, spec_from_files
+
+    tmp = tempfile.mkdtemp(prefix="bench_robustness_")
+    scen = str(resources.files("jaxauv") / "data" / "table4_set1.toml")
+    if args.duration != 60.0:
+        text = open(scen).read().replace("duration_s = 60.0", f"duration_s = {args.duration}")
+        scen = os.path.join(tmp, "scenario.toml")
+        with open(scen, "w") as fh:
+            fh.write(text)
+    spec = spec_from_files(scen, args.spread, jaxauv.recommended_gains(), args.samples, args.chunk)
+    study = get_study(spec)
+    steps_per_run = study.ticks * study.base.scenario.substeps
+    out = {"platform": platform.platform(), "device": str(jax.devices()[0].device_kind),
+           "xla_devices": len(jax.local_devices()), "samples": args.samples, "chunk": args.chunk,
+           "duration_s": args.duration, "plant_steps_per_run": steps_per_run}
+
+    engine = InProcess()
+    t0 = time.perf_counter()
+    list(engine.run(spec, range(min(len(engine.devices), study.n_chunks))))  # compile on every device
+    out["in_process_compile_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    _, merged = run_study(spec, os.path.join(tmp, "inproc"), engine=engine, progress=not args.json)
+    dt = time.perf_counter() - t0
+    rate = args.samples / dt
+    out["in_process"] = {"wall_s": dt, "runs_per_s": rate, "plant_steps_per_s": rate * steps_per_run,
+                         "peak_rss_mb": _rss_mb(),
+                         "extrapolated_1e5_s": 1e5 / rate + out["in_process_compile_s"]}
+    if not args.skip_dask:
+        with Dask(f"local:{args.workers}") as dask:
+            def warm(s=spec):
+                from jaxauv.robustness.study import get_study as g
+                g(s).run_chunk(0)
+                return True
+            t0 = time.perf_counter()
+            dask.client.run(warm)  # every worker compiles once, outside the timing
+            out["dask_compile_s"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            _, dmerged = run_study(spec, os.path.join(tmp, "dask"), engine=dask, progress=not args.json)
+            dt = time.perf_counter() - t0
+
+            def rss():
+                import resource
+                return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+            worker_rss = max(dask.client.run(rss).values())
+        drate = args.samples / dt
+        out["dask"] = {"workers": args.workers, "wall_s": dt, "runs_per_s": drate,
+                       "plant_steps_per_s": drate * steps_per_run, "peak_worker_rss_mb": worker_rss,
+                       "ratio_to_in_process": drate / rate,
+                       "same_bits_as_in_process": bool(np.array_equal(dmerged.metrics, merged.metrics,
+                                                                      equal_nan=True))}
+    shutil.rmtree(tmp, ignore_errors=True)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        for k, v in out.items():
+            print(f"{k}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
