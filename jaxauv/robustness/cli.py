@@ -20,6 +20,8 @@ def register(sub) -> None:
     s.add_argument("--scheduler", help="local, local:W (a Dask LocalCluster of W workers) or tcp://HOST:PORT")
     s.add_argument("--worst-case", action="store_true", help="also search the worst case by gradients")
     s.add_argument("--worst-case-steps", type=int, default=20, help="gradient steps per start (default 20)")
+    s.add_argument("--worst-case-pool", type=int, help="take the starts from the first P Monte Carlo runs "
+                                                        "(default all)")
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(handler=cmd_robustness)
@@ -59,7 +61,7 @@ def cmd_robustness(args) -> None:
         worst = None
         if args.worst_case:
             from .worst import gradient_worst_case
-            worst = gradient_worst_case(study, merged, steps=args.worst_case_steps)
+            worst = gradient_worst_case(study, merged, steps=args.worst_case_steps, pool=args.worst_case_pool)
     finally:
         if hasattr(engine, "close"):
             engine.close()

@@ -110,7 +110,12 @@ class Dask:
             self.client = Client(self.cluster)
             self.name = f"dask local:{workers}"
         else:
-            self.client = Client(scheduler, timeout=30)
+            from ..io import ConfigError
+            try:
+                self.client = Client(scheduler, timeout=30)
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise ConfigError(f"--scheduler: {scheduler}: cannot reach a Dask scheduler there "
+                                  f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
             self.name = f"dask {scheduler}"
 
     def run(self, spec: StudySpec, chunks):

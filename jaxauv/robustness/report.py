@@ -281,20 +281,30 @@ def write_figures(out, study: Study, merged: Merged, summary: dict, env: dict) -
     p = os.path.join(out, "envelopes.png")
     atomic_write(p, _png(fig))
     written.append(p)
-    # the pipe cross-section with the hull at each run's closest approach
+    # the pipe cross-section with the hull's ends at each run's closest approach
     r_pipe = float(np.asarray(study.base.scenario.pipe.diameter)) / 2
     r_hull = float(np.asarray(study.base.vehicle.radius))
-    y = merged.column("y_at_min_clearance_m")[rows]
-    z = merged.column("z_at_min_clearance_m")[rows]
+    half = float(np.asarray(study.base.vehicle.length)) / 2
+
+    def ends(i):
+        y, z = merged.column("y_at_min_clearance_m")[i], merged.column("z_at_min_clearance_m")[i]
+        th, ps = np.radians(merged.column("pitch_at_min_clearance_deg")[i]), np.radians(
+            merged.column("yaw_at_min_clearance_deg")[i])
+        dy, dz = half * np.sin(ps) * np.cos(th), -half * np.sin(th)  # body x axis in NED, times l/2
+        return (y + dy, z + dz), (y - dy, z - dz)
+
+    (ny, nz), (ty, tz) = ends(rows)
     fig, ax = plt.subplots(figsize=(5.5, 5.5))
     th = np.linspace(0, 2 * np.pi, 200)
     ax.plot(r_pipe * np.cos(th), r_pipe * np.sin(th), "k-", lw=1.5, label="pipe wall")
     ax.plot((r_pipe - r_hull) * np.cos(th), (r_pipe - r_hull) * np.sin(th), "k:", lw=0.8,
-            label="centre limit (level hull)")
-    ax.scatter(y, z, s=4, alpha=0.4, label="hull centre at closest approach")
+            label="limit of a hull end's centre")
+    ax.scatter(ny, nz, s=4, alpha=0.4, label="nose at closest approach")
+    ax.scatter(ty, tz, s=4, alpha=0.4, label="tail at closest approach")
     if worst:
-        wy, wz = merged.column("y_at_min_clearance_m")[worst[0]], merged.column("z_at_min_clearance_m")[worst[0]]
-        ax.plot(wy + r_hull * np.cos(th), wz + r_hull * np.sin(th), "r-", lw=1, label=f"hull, run {worst[0]}")
+        for (ey, ez), lab in zip(ends(worst[0]), ("nose", "tail")):
+            ax.plot(ey + r_hull * np.cos(th), ez + r_hull * np.sin(th), "r-", lw=1)
+        ax.plot([], [], "r-", label=f"hull ends, run {worst[0]}")
     ax.set_aspect("equal")
     ax.invert_yaxis()  # z down
     ax.set_xlabel("y [m] (starboard)")
