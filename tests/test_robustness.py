@@ -106,6 +106,8 @@ BAD = [
     ("[design]\nmethod = 'halton'\n[vehicle.bg_m]\ndistribution = 'uniform'\nlow = 0.0\nhigh = 0.01\n",
      "[design] method: expected one of"),
     ("[failure]\nclearance = 1\n", "[failure] clearance: unknown key"),
+    ("[failure]\nsettling_band_pct = 0\n[vehicle.bg_m]\ndistribution = 'uniform'\nlow = 0.0\nhigh = 0.01\n",
+     "[failure] settling_band_pct: must be in (0, 100)"),
     ("[design]\nseed = 1\n", "no uncertain quantity"),
 ]
 

@@ -84,9 +84,12 @@ def summarise(study: Study, merged: Merged, *, engine="", worst_case=None) -> di
         "runs": study.n_runs, "runs_in_statistics": n, "chunk": study.spec.chunk, "dtype": study.spec.dtype,
         "engine": engine, "compute_s": merged.compute_s, "computed_runs": merged.computed_runs,
         "runs_per_s": (merged.computed_runs / merged.compute_s) if merged.compute_s > 0 else None,
+        "runs_per_s_after_first_chunk": (merged.steady[1] / merged.steady[0]) if merged.steady and
+        merged.steady[0] > 0 else None,
         "stepped_axes": list(study.stepped), "percentiles": pct, "failure": failure,
         "failure_thresholds": {"min_wall_clearance_m": study.spread.min_wall_clearance_m,
-                               "settling_time_s": study.spread.settling_time_s},
+                               "settling_time_s": study.spread.settling_time_s,
+                               "settling_band_pct": study.spread.settling_band_pct},
         "sensitivity_spearman": sens,
         "envelope_method": (f"fixed histograms per time bin ({len(study.times)} bins of "
                             f"{study.stride * study.period:g} s; {ENVELOPE_BINS} value bins per axis over the step's range widened by {ENVELOPE_MARGIN:g} step each way), summed over chunks; "
@@ -134,8 +137,10 @@ def format_table(summary: dict) -> str:
     lines = [f"robustness: {summary['runs']} runs ({summary['runs_in_statistics']} in the statistics), "
              f"design {summary['design']}, chunk {summary['chunk']}, {summary['engine']}"]
     if summary.get("runs_per_s"):
+        after = summary.get("runs_per_s_after_first_chunk")
         lines.append(f"computed {summary['computed_runs']} runs in {summary['compute_s']:.1f} s "
-                     f"({summary['runs_per_s']:.1f} runs/s)")
+                     f"({summary['runs_per_s']:.1f} runs/s with the compile"
+                     + (f", {after:.1f} runs/s after the first chunk)" if after else ")"))
     lines.append("")
     lines.append(f"{'metric':36s} {'p5':>11s} {'p50':>11s} {'p95':>11s} {'p99':>11s} {'finite':>7s}")
     f = lambda v: f"{v:11.4g}" if v is not None else f"{'-':>11s}"  # noqa: E731

@@ -36,7 +36,9 @@ Quantities that have no scenario key (documented names of their own):
 Two further tables: ``[design]`` (``method = "sobol" | "lhs" | "random"``,
 ``seed``, ``sobol_indices``) and ``[failure]`` (``settling_time_s``: a stepped
 axis not settled by then is a failure, default the end of the record;
-``min_wall_clearance_m``: clearance at or below it is wall contact, default 0).
+``settling_band_pct``: the settling band, % of the step, default 2 as
+``jaxauv evaluate``; ``min_wall_clearance_m``: clearance at or below it is
+wall contact, default 0).
 
 Every error is a one-line :class:`~jaxauv.io.ConfigError` naming the file and
 the key.
@@ -154,6 +156,7 @@ class Spread:
     seed: int = 0
     sobol_indices: bool = False
     settling_time_s: float | None = None
+    settling_band_pct: float = 2.0
     min_wall_clearance_m: float = 0.0
     text_hash: str = ""
 
@@ -287,7 +290,7 @@ def _quantity(path, name, body, nominal) -> Quantity:
 
 
 _DESIGN = {"method": "sobol", "seed": 0, "sobol_indices": False}
-_FAILURE = {"settling_time_s": None, "min_wall_clearance_m": 0.0}
+_FAILURE = {"settling_time_s": None, "settling_band_pct": 2.0, "min_wall_clearance_m": 0.0}
 
 
 def spread_from_doc(path, doc: dict, nominal: dict | None = None) -> Spread:
@@ -333,6 +336,9 @@ def spread_from_doc(path, doc: dict, nominal: dict | None = None) -> Spread:
         if settle <= 0:
             raise ConfigError(f"{path}: [failure] settling_time_s: must be > 0, got {settle}")
     clearance = _num(path, "[failure] min_wall_clearance_m", failure["min_wall_clearance_m"])
+    band = _num(path, "[failure] settling_band_pct", failure["settling_band_pct"])
+    if not 0 < band < 100:
+        raise ConfigError(f"{path}: [failure] settling_band_pct: must be in (0, 100), got {band}")
     if not quantities:
         raise ConfigError(f"{path}: no uncertain quantity (add a table such as [vehicle.Y_vv])")
     if "environment.turbulence_time_scale_s" in {q.name for q in quantities} and \
@@ -340,7 +346,8 @@ def spread_from_doc(path, doc: dict, nominal: dict | None = None) -> Spread:
         raise ConfigError(f"{path}: [environment.turbulence_time_scale_s]: needs "
                           f"[environment.turbulence_intensity_mps] too")
     return Spread(path=str(path), quantities=tuple(quantities), method=design["method"], seed=seed,
-                  sobol_indices=design["sobol_indices"], settling_time_s=settle, min_wall_clearance_m=clearance,
+                  sobol_indices=design["sobol_indices"], settling_time_s=settle, settling_band_pct=band,
+                  min_wall_clearance_m=clearance,
                   text_hash=hashlib.sha256(repr(doc).encode()).hexdigest())
 
 

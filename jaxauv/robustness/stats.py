@@ -21,16 +21,20 @@ def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> tuple[float, fl
     return lo, hi
 
 
+#: Fewer finite rows than this give no rank correlation (a handful of points gives +-1 by chance).
+MIN_ROWS = 10
+
+
 def spearman(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Spearman rank correlation of each column of ``x`` (n, p) with ``y`` (n,), over rows where ``y`` is finite.
 
     Ties get average ranks (Pearson correlation of the ranks); a constant
-    column gives NaN.
+    column, or fewer than :data:`MIN_ROWS` finite rows, gives NaN.
     """
     from scipy.stats import rankdata
 
     ok = np.isfinite(y) & np.all(np.isfinite(x), axis=1)
-    if ok.sum() < 3:
+    if ok.sum() < MIN_ROWS:
         return np.full(x.shape[1], np.nan)
     rx = rankdata(x[ok], axis=0)
     ry = rankdata(y[ok])

@@ -181,7 +181,8 @@ class Study:
         out = []
         for a in self.stepped:
             k = AXES.index(a)
-            s = step_info(traj.t, signals[:, k], signals[0, k], sp[k])
+            s = step_info(traj.t, signals[:, k], signals[0, k], sp[k],
+                          settling_threshold=self.spread.settling_band_pct / 100.0)
             out += [s.rise_time, s.settling_time, s.overshoot, s.steady_state_error]
         clr = traj.wall_clearance
         i_min = jnp.argmin(clr)
@@ -402,12 +403,18 @@ def run_study(spec: StudySpec, out: str, *, engine=None, resume=False, progress=
     if log is not None and resume:
         log(f"resume: {study.n_chunks - len(missing)} of {study.n_chunks} chunks on disk, computing {len(missing)}")
     t0 = time.perf_counter()
+    first = None
     for r in engine.run(spec, missing):
         write_chunk(out, r)
         merged.add(r)
         bar.update(len(r["index"]), merged.failures_in(r))
+        if first is None:
+            first = (time.perf_counter(), len(r["index"]))
     bar.close()
     merged.compute_s = time.perf_counter() - t0
+    if first is not None and len(missing) > 1:  # the rate once compiled: from the first finished chunk on
+        merged.steady = (time.perf_counter() - first[0],
+                         sum(min(spec.chunk, study.n_runs - c * spec.chunk) for c in missing) - first[1])
     merged.computed_runs = sum(min(study.spec.chunk, study.n_runs - c * study.spec.chunk) for c in missing)
     return study, merged
 
@@ -426,6 +433,8 @@ class Merged:
         self.histogram = np.zeros((len(study.times), len(study.stepped), nb), np.int64)
         self.compute_s = 0.0
         self.computed_runs = 0
+        self.steady = None
+        """(seconds, runs) after the first finished chunk: the rate without the compile."""
 
     def add(self, r):
         i = np.asarray(r["index"])
