@@ -13,7 +13,10 @@ does).  Figures:
   the sensor chain, controller, perturbation and metrics included);
 * ``peak_rss_mb``: the largest resident set of the driver (in-process) and of
   any worker (Dask), from ``getrusage``;
-* ``extrapolated_1e5_s``: 1e5 runs at the measured rate plus one compile.
+* ``extrapolated_1e5_s``: 1e5 runs at the measured rate plus one compile;
+* ``runs_per_cpu_s``: runs per CPU second of the process (workers' for Dask):
+  on a shared machine the wall-clock rate depends on the other load, this
+  much less (times the core count it bounds an idle machine's rate).
 
 The in-process engine uses ``--host-devices`` XLA CPU devices (default: the
 core count), set before JAX starts.  Same samples on both engines; their
@@ -53,6 +56,14 @@ def _rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _cpu_s():
+    """CPU seconds of this process so far (user + system, all threads)."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def main(argv=None):
     args = _args(argv)
     flags = os.environ.get("XLA_FLAGS", "")
@@ -85,11 +96,12 @@ def main(argv=None):
     t0 = time.perf_counter()
     list(engine.run(spec, range(min(len(engine.devices), study.n_chunks))))  # compile on every device
     out["in_process_compile_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_s()
     _, merged = run_study(spec, os.path.join(tmp, "inproc"), engine=engine, progress=not args.json)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, _cpu_s() - c0
     rate = args.samples / dt
-    out["in_process"] = {"wall_s": dt, "runs_per_s": rate, "plant_steps_per_s": rate * steps_per_run,
+    out["in_process"] = {"wall_s": dt, "cpu_s": cpu, "runs_per_s": rate, "plant_steps_per_s": rate * steps_per_run,
+                         "runs_per_cpu_s": args.samples / cpu,
                          "peak_rss_mb": _rss_mb(),
                          "extrapolated_1e5_s": 1e5 / rate + out["in_process_compile_s"]}
     if not args.skip_dask:
@@ -101,16 +113,23 @@ def main(argv=None):
             t0 = time.perf_counter()
             dask.client.run(warm)  # every worker compiles once, outside the timing
             out["dask_compile_s"] = time.perf_counter() - t0
+            def cpu():
+                import resource
+                r = resource.getrusage(resource.RUSAGE_SELF)
+                return r.ru_utime + r.ru_stime
+            w0 = sum(dask.client.run(cpu).values())
             t0 = time.perf_counter()
             _, dmerged = run_study(spec, os.path.join(tmp, "dask"), engine=dask, progress=not args.json)
             dt = time.perf_counter() - t0
+            wcpu = sum(dask.client.run(cpu).values()) - w0
 
             def rss():
                 import resource
                 return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
             worker_rss = max(dask.client.run(rss).values())
         drate = args.samples / dt
-        out["dask"] = {"workers": args.workers, "wall_s": dt, "runs_per_s": drate,
+        out["dask"] = {"workers": args.workers, "wall_s": dt, "workers_cpu_s": wcpu, "runs_per_s": drate,
+                       "runs_per_worker_cpu_s": args.samples / wcpu,
                        "plant_steps_per_s": drate * steps_per_run, "peak_worker_rss_mb": worker_rss,
                        "ratio_to_in_process": drate / rate,
                        "same_bits_as_in_process": bool(np.array_equal(dmerged.metrics, merged.metrics,
