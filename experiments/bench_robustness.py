@@ -79,6 +79,10 @@ def main(argv=None):
     from jaxauv.robustness.study import get_study, run_study, spec_from_files
 
     tmp = tempfile.mkdtemp(prefix="bench_robustness_")
+    # a persistent compilation cache, so the Dask workers load what the driver compiled (outside the timing
+    # either way; it only shortens the run)
+    jax.config.update("jax_compilation_cache_dir", os.path.join(tmp, "xla_cache"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     scen = str(resources.files("jaxauv") / "data" / "table4_set1.toml")
     if args.duration != 60.0:
         text = open(scen).read().replace("duration_s = 60.0", f"duration_s = {args.duration}")
