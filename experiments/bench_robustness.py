@@ -46,6 +46,7 @@ def _args(argv):
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--spread", default=os.path.join(HERE, "spreads", "table2.toml"))
     p.add_argument("--skip-dask", action="store_true")
+    p.add_argument("--skip-baseline", action="store_true")
     p.add_argument("--json", action="store_true")
     return p.parse_args(argv)
 
@@ -72,6 +73,7 @@ def main(argv=None):
     from importlib import resources
 
     import jax
+    import jax.numpy as jnp
     import numpy as np
 
     import jaxauv
@@ -108,6 +110,22 @@ def main(argv=None):
                          "runs_per_cpu_s": args.samples / cpu,
                          "peak_rss_mb": _rss_mb(),
                          "extrapolated_1e5_s": 1e5 / rate + out["in_process_compile_s"]}
+    if not args.skip_baseline:
+        # the bare batched rollout of the nominal scenario (no perturbation, no metrics), one device,
+        # one call of a chunk's size: what the study's machinery adds shows against it
+        base = study.base
+        batch = jax.tree.map(lambda x: jnp.broadcast_to(x, (args.chunk,) + x.shape), base.scenario)
+        keys = jax.random.split(jax.random.key(0), args.chunk)
+        jaxauv.simulate_batch(base.vehicle, base.gains, batch, keys=keys, in_axes=(None, None, 0)).eta.block_until_ready()
+        times = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            jaxauv.simulate_batch(base.vehicle, base.gains, batch, keys=keys,
+                                  in_axes=(None, None, 0)).eta.block_until_ready()
+            times.append(time.perf_counter() - t0)
+        brate = args.chunk / float(np.median(times))
+        out["bare_batched_rollout_one_device"] = {"runs_per_s": brate, "plant_steps_per_s": brate * steps_per_run,
+                                                  "median_of": len(times)}
     if not args.skip_dask:
         with Dask(f"local:{args.workers}") as dask:
             def warm(s=spec):
