@@ -120,7 +120,8 @@ def test_bad_spread_files_name_file_and_key(text, fragment):
     assert msg.startswith("u.toml: ") and fragment in msg and "\n" not in msg
 
 
-def test_cli_bad_spread_exits_2_with_one_line(tmp_path, capsys):
+def test_cli_bad_spread_exits_2_with_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # the command sets the host device count
     s, u = tmp_path / "s.toml", tmp_path / "u.toml"
     s.write_text(SCENARIO)
     u.write_text("[vehicle.Y_vv]\ndistribution = 'uniform'\nlow = 2.0\n")

@@ -42,7 +42,7 @@ def cmd_robustness(args) -> None:
     from .study import run_study, spec_from_files
 
     if not args.scheduler:
-        _host_devices()
+        _host_devices()  # before anything starts the XLA backend (loading the scenario does)
     if args.samples < 1:
         raise ConfigError(f"--samples: expected an integer >= 1, got {args.samples}")
     if args.chunk < 1:
