@@ -48,15 +48,23 @@ class InProcess:
             todo.put(c)
         done: queue.Queue = queue.Queue(maxsize=2 * len(self.devices))  # bounded: results are consumed as they come
         stop = threading.Event()
+        compiling = threading.Lock()  # one device compiles at a time: the compiles' memory does not add up
 
         def worker(device):
+            first = True
             while not stop.is_set():
                 try:
                     c = todo.get_nowait()
                 except queue.Empty:
                     return
                 try:
-                    done.put(("ok", study.run_chunk(c, device)))
+                    if first:
+                        with compiling:
+                            r = study.run_chunk(c, device)
+                        first = False
+                    else:
+                        r = study.run_chunk(c, device)
+                    done.put(("ok", r))
                 except BaseException as exc:  # noqa: BLE001 - handed to the driver, which re-raises
                     done.put(("error", exc))
                     return
