@@ -361,6 +361,8 @@ def build_parser():
     register_hardware(sub)
     from .firmware_export import register as _register_firmware  # export-c, pil
     _EXTRA_HANDLERS.update(_register_firmware(sub))
+    from .robustness.cli import register as register_robustness
+    register_robustness(sub)
     return p
 
 
@@ -373,7 +375,7 @@ def main(argv=None):
     from .hil.cli import handlers as hardware_handlers
     handlers.update(hardware_handlers())
     try:
-        handlers[args.command](args)
+        handlers.get(args.command, getattr(args, "handler", None))(args)
     except _Fail as exc:
         print(f"jaxauv: error: {exc}", file=sys.stderr)
         return exc.code
