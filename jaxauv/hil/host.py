@@ -266,12 +266,16 @@ class HostLoop:
             self._wait_boot()
             if self.mode == "onboard" and self.send_gains:
                 self._upload_gains()
-            if self.sensors is None:  # the phase of the Due's period
-                got = self.link.wait_for(lambda m: isinstance(m, P.Sensors), 3 * self.period, sink=self._ingest)
-                if got is not None:
-                    self._ingest(got)
             gc.collect()
             gc.freeze()  # what is alive now is left alone by the collector: no long pause mid-run
+            # the phase of the Due's period: the arrival of a SENSORS frame read as it comes (frames queued
+            # while the host was busy carry no timing)
+            self._pump(0.0)
+            last = None if self.sensors is None else self.sensors.seq
+            got = self.link.wait_for(lambda m: isinstance(m, P.Sensors) and m.seq != last, 3 * self.period,
+                                     sink=self._ingest)
+            if got is not None:
+                self._ingest(got)
             if self.mode != "paper-hil" and not self._arm():
                 code = 1
             else:
