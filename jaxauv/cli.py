@@ -54,10 +54,11 @@ def _run(vehicle, scenario, gains, seed=0):
     return traj
 
 
-def _metrics(traj):
+def _metrics(traj, vehicle=None, band_pct=2.0):
     from .evaluate import run_metrics
 
-    return run_metrics(traj)
+    max_flow = None if vehicle is None else float(np.asarray(vehicle.pumps.max_flow))
+    return run_metrics(traj, band_pct=band_pct, max_flow=max_flow)
 
 
 def cmd_simulate(args):
@@ -67,7 +68,7 @@ def cmd_simulate(args):
     traj = _run(vehicle, scenario, gains, args.seed_value)
     # everything is rendered in memory first, so a failure leaves no partial output
     csv_text = io.trajectory_csv(traj)
-    metrics_text = json.dumps(_metrics(traj), indent=2, allow_nan=False) + "\n"
+    metrics_text = json.dumps(_metrics(traj, vehicle), indent=2, allow_nan=False) + "\n"
     title = f"{os.path.basename(path)} ({args.gains or 'recommended'} gains)"
     states_png = plotting.states_figure(traj, title)
     flows_png = plotting.flows_figure(traj, title)
@@ -80,11 +81,16 @@ def cmd_simulate(args):
 
 def cmd_evaluate(args):
     vehicle, scenario, gains, _ = _load(args)
-    metrics = _metrics(_run(vehicle, scenario, gains, args.seed_value))
+    if not (math.isfinite(args.band_pct) and 0 < args.band_pct < 100):
+        from .io import ConfigError
+
+        raise ConfigError(f"--band-pct: expected a settling band in (0, 100) %, got {args.band_pct}")
+    metrics = _metrics(_run(vehicle, scenario, gains, args.seed_value), vehicle, args.band_pct)
     if args.json:
         print(json.dumps(metrics, allow_nan=False))
         return
-    print(f"{'axis':6s} {'rise_s':>8s} {'settle_s':>9s} {'OS_%':>7s} {'peak':>9s} {'t_peak':>7s} {'e_ss':>9s}")
+    print(f"{'axis':6s} {'rise_s':>8s} {'settle_s':>9s} {'OS_%':>7s} {'peak':>9s} {'t_peak':>7s} {'e_ss':>9s}"
+          f"   (settling in a {args.band_pct:g} % band)")
     for axis, m in metrics.items():
         if axis not in AXES:
             continue
@@ -97,6 +103,8 @@ def cmd_evaluate(args):
     print(f"min wall clearance {metrics['min_wall_clearance_m']:.4f} m, wall contact: {metrics['wall_contact']}, "
           f"sonar fixes {100 * metrics['sonar_fix_fraction']:.0f} % of ticks, controller faults "
           f"{metrics['controller_faults']}")
+    print("pump activity (RMS flow change per control period, last 20 s) "
+          + " ".join(f"J{j + 1} {a:.1f}" for j, a in enumerate(metrics["pump_activity_pct"])) + " % of full flow")
 
 
 def _gains(name, period):
@@ -125,15 +133,18 @@ class _Progress:
         self.tty = self.stream.isatty()
 
     def __call__(self, step, loss, metrics, lr):
-        with warnings.catch_warnings():  # axes nobody steps are all-NaN columns
-            warnings.simplefilter("ignore", RuntimeWarning)
-            os_ = np.nanmax(np.asarray(metrics.overshoot_pct, np.float64), axis=0)
-            ts = np.nanmax(np.asarray(metrics.settling_time_s, np.float64), axis=0)
-        parts = [f"{a} OS {o:.1f}% Ts {t:.1f}s" for a, o, t in zip(AXES, os_, ts) if np.isfinite(o)]
+        parts = []
+        if metrics is not None:  # the smooth metrics Adam's loss saw (LM reports its cost only)
+            with warnings.catch_warnings():  # axes nobody steps are all-NaN columns
+                warnings.simplefilter("ignore", RuntimeWarning)
+                os_ = np.nanmax(np.asarray(metrics.overshoot_pct, np.float64), axis=0)
+                ts = np.nanmax(np.asarray(metrics.settling_time_s, np.float64), axis=0)
+            parts = [f"{a} OS {o:.1f}% Ts {t:.1f}s" for a, o, t in zip(AXES, os_, ts) if np.isfinite(o)]
         width = 24
         done = int(width * (step + 1) / self.total)
         text = (f"[{'#' * done}{'.' * (width - done)}] {step + 1}/{self.total} loss "
-                f"{'rejected' if loss is None else f'{loss:.4g}'} lr {lr:.3g} | " + "; ".join(parts))
+                f"{'rejected' if loss is None else f'{loss:.4g}'}"
+                + ("" if not math.isfinite(lr) else f" lr {lr:.3g}") + " | " + "; ".join(parts))
         if self.tty:
             print("\r" + text[:160], end="", file=self.stream, flush=True)
             if step + 1 == self.total:
@@ -143,25 +154,33 @@ class _Progress:
 
 
 def _report_rows(report):
+    t = report.targets
     rows = []
     for i, (case, plant, seed) in enumerate(report.labels):
         for k, axis in enumerate(AXES):
             if np.isfinite(report.overshoot_pct[i, k]):
                 ts = report.settling_time_s[i, k]
+                fin = lambda x: float(x) if np.isfinite(x) else None  # noqa: E731 - no target / never: null
                 rows.append({"case": case, "plant": plant, "seed": seed, "axis": axis,
                              "overshoot_pct": float(report.overshoot_pct[i, k]),
-                             "settling_time_s": float(ts) if np.isfinite(ts) else None,
+                             "overshoot_target_pct": fin(t.overshoot_pct[i, k]),
+                             "settling_time_s": fin(ts), "settling_target_s": fin(t.settling_time_s[i, k]),
+                             "settling_band_pct": float(report.settling_band_pct[i, k]),
+                             "max_pump_activity_pct": float(np.max(report.pump_activity_pct[i])),
                              "meets": bool(report.meets[i])})
     return rows
 
 
 def _print_report(title, report):
     print(f"{title}: {int(np.sum(report.meets))}/{len(report.meets)} batch members meet their targets "
-          f"(hard logic, sensors as in the file)")
+          f"(hard logic, sensors as in the file; target in brackets)")
     for r in _report_rows(report):
         ts = "never" if r["settling_time_s"] is None else f"{r['settling_time_s']:.2f} s"
-        print(f"  {r['case']:22s} {r['plant']:12s} seed {r['seed']!s:4s} {r['axis']:5s} "
-              f"OS {r['overshoot_pct']:6.2f} %  settle {ts:>8s}  {'ok' if r['meets'] else 'MISSED'}")
+        os_t = "" if r["overshoot_target_pct"] is None else f"<= {r['overshoot_target_pct']:g}"
+        ts_t = "" if r["settling_target_s"] is None else f"<= {r['settling_target_s']:g}"
+        print(f"  {r['case']:20s} {r['plant']:12s} seed {r['seed']!s:4s} {r['axis']:5s} "
+              f"OS {r['overshoot_pct']:6.2f} % [{os_t:>7s}]  settle ({r['settling_band_pct']:g} % band) "
+              f"{ts:>8s} [{ts_t:>6s}]  {'ok' if r['meets'] else 'MISSED'}")
 
 
 def cmd_tune(args):
@@ -170,28 +189,46 @@ def cmd_tune(args):
     from . import io, plotting
     from .pid import check_filter
     from .simulate import simulate
-    from .tune import problem_from_spec, tune, verify
+    from .tune import cma_tune, lm_tune, problem_from_spec, tune
 
     spec = io.load_tuning(args.scenario)
     period = float(np.asarray(spec.scenario.control_period))
     gains0 = _gains(args.gains, period)
     steps = spec.steps if args.steps is None else args.steps
+    method = args.method or spec.method
+    if method != "adam" and (args.checkpoint or args.resume):
+        raise io.ConfigError(f"--checkpoint: only the adam method writes checkpoints (method {method})")
     gmap, train, verify_batch = problem_from_spec(spec, gains0)
-    print(f"tuning {gmap.size} gains ({', '.join(spec.axes)}) over {train.size} rollouts per step, "
-          f"{steps} steps", file=sys.stderr)
-    before = verify(gains0, verify_batch)
-    result = tune(gmap, train, spec.loss, steps=steps, learning_rate=spec.learning_rate,
-                  clip_norm=spec.clip_norm, verify_batch=verify_batch, check_every=spec.check_every,
-                  stop_at_target=spec.stop_at_target,
-                  gradient_window=spec.gradient_window_ticks, checkpoint=args.checkpoint, resume=args.resume,
-                  progress=_Progress(steps))
+    unit = {"lm": "accepted Levenberg-Marquardt steps", "adam": "Adam steps", "cma": "CMA-ES generations"}[method]
+    print(f"tuning {gmap.size} gains ({', '.join(spec.axes)}) over {train.size} rollouts, at most {steps} {unit}",
+          file=sys.stderr)
+    if method == "lm":
+        if spec.loss.aggregate != "mean":
+            raise io.ConfigError(f"{args.scenario}: [tuning] aggregate: the lm method needs \"mean\" "
+                                 f"(got {spec.loss.aggregate!r}); use --method adam or cma")
+        result = lm_tune(gmap, train, spec.loss, steps=steps, verify_batch=verify_batch, check_every=1,
+                         stop_at_target=spec.stop_at_target, progress=_Progress(steps))
+    elif method == "cma":
+        lam = 4 + int(3 * math.log(gmap.size))
+        result = cma_tune(gmap, train, spec.loss, max_evaluations=steps * lam, sigma0=0.3, popsize=lam,
+                          verify_batch=verify_batch, check_every=1, stop_at_target=spec.stop_at_target)
+    else:
+        result = tune(gmap, train, spec.loss, steps=steps, learning_rate=spec.learning_rate,
+                      clip_norm=spec.clip_norm, verify_batch=verify_batch, check_every=spec.check_every,
+                      stop_at_target=spec.stop_at_target,
+                      gradient_window=spec.gradient_window_ticks, checkpoint=args.checkpoint, resume=args.resume,
+                      progress=_Progress(steps))
     gains = result.gains
     values = np.concatenate([np.asarray(getattr(gains, k)) for k in "PIDN"])
     if not np.all(np.isfinite(values)):
         raise _Fail("tuning produced non-finite gains; nothing written", EXIT_NONFINITE)
     check_filter(gains, period)
+    before = result.start_report
     _print_report("before", before)
     _print_report("after", result.report)
+    if not result.improved:
+        print(f"nothing the {method} search tried verified better than the starting gains on the hard logic: "
+              f"writing the starting gains unchanged")
     outputs = {args.out: io.gains_json(gains)}
     if args.plots:
         cases = []
@@ -203,7 +240,10 @@ def cmd_tune(args):
                           simulate(spec.vehicle, gains, scen, key=key)))
         outputs[os.path.join(args.plots, "step_responses.png")] = plotting.step_responses_figure(cases)
         outputs[os.path.join(args.plots, "loss.png")] = plotting.loss_figure(result.history)
-        summary = {"before": _report_rows(before), "after": _report_rows(result.report), "reached": result.reached,
+        summary = {"method": method, "improved": result.improved,
+                   "before": _report_rows(before), "after": _report_rows(result.report),
+                   "reached": None if result.reached is None else
+                   {k: v for k, v in result.reached.items() if k != "theta"},
                    "steps": len(result.history), "free_gains": gmap.names(),
                    "seconds": result.history[-1]["seconds"] if result.history else 0.0}
         outputs[os.path.join(args.plots, "tuning.json")] = json.dumps(summary, indent=2, allow_nan=False) + "\n"
@@ -291,12 +331,18 @@ def build_parser():
             s.add_argument("--out", required=True, help="output directory")
         else:
             s.add_argument("--json", action="store_true")
-    s = sub.add_parser("tune", help="tune PID gains by gradients through the closed loop, verify on the hard logic")
+            s.add_argument("--band-pct", type=float, default=2.0,
+                           help="settling band, %% of the step (default 2, MATLAB's)")
+    s = sub.add_parser("tune", help="tune PID gains through the closed loop (LM, Adam or CMA-ES), verify on the hard logic")
     s.add_argument("--scenario", required=True, help="tuning TOML: a scenario plus [targets], [tuning], [[cases]]")
     s.add_argument("--out", required=True, help="gains JSON to write")
     s.add_argument("--gains", help="starting gains: JSON, 'paper' or 'recommended' (default)")
     s.add_argument("--plots", help="directory for step_responses.png, loss.png and tuning.json")
-    s.add_argument("--steps", type=int, help="optimiser steps (default: [tuning] steps)")
+    s.add_argument("--steps", type=int, help="optimiser steps (default: [tuning] steps): accepted steps for lm, "
+                   "generations for cma")
+    s.add_argument("--method", choices=("lm", "adam", "cma"),
+                   help="search: lm (Levenberg-Marquardt, the fastest measured), adam or cma "
+                        "(default: [tuning] method, else lm)")
     s.add_argument("--checkpoint", help="checkpoint file (.npz), written every 10 steps")
     s.add_argument("--resume", action="store_true", help="continue from --checkpoint if it exists")
     s = sub.add_parser("openloop", help="steady full-flow velocities (Table V)")

@@ -27,8 +27,9 @@ def _finite_or_none(x):
     return x if math.isfinite(x) else None
 
 
-def trajectory_metrics(traj) -> dict:
-    """``{axis: {rise_time_s, settling_time_s, overshoot_pct, peak, peak_time_s, steady_state_error} | None}``.
+def trajectory_metrics(traj, band_pct: float = 2.0) -> dict:
+    """``{axis: {rise_time_s, settling_time_s, settling_band_pct, overshoot_pct, peak, peak_time_s,
+    steady_state_error} | None}``; settling times in a band of ``band_pct`` % of the step.
 
     Measured on the plant's true state against the final setpoint, relative to
     the step from the initial value; an axis whose setpoint equals its initial
@@ -45,10 +46,11 @@ def trajectory_metrics(traj) -> dict:
             out[axis] = None
             continue
         scale = AXIS_UNITS[axis][1]
-        s = step_info(t, y * scale, y0 * scale, yf * scale)
+        s = step_info(t, y * scale, y0 * scale, yf * scale, settling_threshold=band_pct / 100.0)
         out[axis] = {
             "rise_time_s": _finite_or_none(s.rise_time),
             "settling_time_s": _finite_or_none(s.settling_time),
+            "settling_band_pct": float(band_pct),
             "overshoot_pct": _finite_or_none(s.overshoot),
             "peak": _finite_or_none(s.peak),
             "peak_time_s": _finite_or_none(s.peak_time),
@@ -83,14 +85,29 @@ def error_split(traj, window_s: float = 20.0) -> dict:
     return out
 
 
-def run_metrics(traj) -> dict:
-    """Per-axis step metrics plus the run-level figures ``jaxauv evaluate`` and ``metrics.json`` report."""
-    out = trajectory_metrics(traj)
+def pump_activity_pct(traj, max_flow: float, window_s: float = 20.0) -> list:
+    """Per pump, the RMS change of its delivered flow per control period over the last ``window_s``
+    [% of full flow ``max_flow``] (how much the pumps chatter while the vehicle holds)."""
+    t = np.asarray(traj.t, np.float64)
+    q = np.asarray(traj.pump_flows, np.float64)
+    last = t[1:] >= t[-1] - window_s + 1e-9
+    dq = np.diff(q, axis=0)[last] / max_flow
+    return [float(100.0 * np.sqrt(np.mean(np.square(dq[:, j])))) if len(dq) else 0.0 for j in range(q.shape[1])]
+
+
+def run_metrics(traj, band_pct: float = 2.0, max_flow: float | None = None) -> dict:
+    """Per-axis step metrics plus the run-level figures ``jaxauv evaluate`` and ``metrics.json`` report.
+
+    ``max_flow`` [m^3/s] (the vehicle's full pump flow) adds ``pump_activity_pct``.
+    """
+    out = trajectory_metrics(traj, band_pct)
     clearance = np.asarray(traj.wall_clearance, np.float64)
     out["min_wall_clearance_m"] = float(np.min(clearance))
     out["wall_contact"] = bool(np.any(clearance <= 0.0))
     out["sonar_fix_fraction"] = float(np.mean(np.asarray(traj.fix_valid)))
     out["controller_faults"] = int(np.asarray(traj.faults))
+    if max_flow is not None:
+        out["pump_activity_pct"] = pump_activity_pct(traj, max_flow)
     return out
 
 

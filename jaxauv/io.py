@@ -412,8 +412,9 @@ def read_trajectory_csv(path) -> dict[str, np.ndarray]:
 _TUNING = {"tune": None, "steps": 300, "learning_rate": 0.05, "clip_norm": 1.0, "horizon_s": None,
            "seeds": [0], "robust_coefficient_sets": [], "robust_settle_factor": 2.0, "robust_overshoot_pct": 15.0,
            "aggregate": "mean", "cvar_alpha": 0.2, "margin": 0.85, "width": 1e-3, "effort_weight": 0.01,
-           "tracking_weight": 0.05, "hold_weight": 0.01, "gradient_window_s": 0.0, "check_every": 10, "stop_at_target": False}
-_TARGET_KEYS = ("overshoot_pct", "settling_time_s", "rise_time_s")
+           "tracking_weight": 1.0, "hold_weight": 0.01,
+           "envelope_weight": 100.0, "hinge_weight": 0.0, "pump_weight": 0.0, "method": "lm", "gradient_window_s": 0.0, "check_every": 10, "stop_at_target": False}
+_TARGET_KEYS = ("overshoot_pct", "settling_time_s", "rise_time_s", "settling_band_pct")
 _SETPOINT_KEYS = ("surge_mps", "sway_m", "heave_m", "pitch_deg", "yaw_deg")
 
 
@@ -440,6 +441,8 @@ class TuningSpec(typing.NamedTuple):
     robust_overshoot_pct: float
     check_every: int
     stop_at_target: bool
+    method: str = "lm"
+    """Search: lm (Levenberg-Marquardt), adam or cma."""
 
 
 def _targets_table(path, where, body, min_clearance_default=0.0):
@@ -459,6 +462,9 @@ def _targets_table(path, where, body, min_clearance_default=0.0):
             if k not in _TARGET_KEYS:
                 raise _unknown(path, f"{where}.{axis}", k, _TARGET_KEYS)
             table.setdefault(axis, {})[k] = _number(path, f"[{where}.{axis}] {k}", v, positive=True)
+            if k == "settling_band_pct" and not table[axis][k] < 100:
+                raise ConfigError(f"{path}: [{where}.{axis}] settling_band_pct: expected a band below 100 %, "
+                                  f"got {table[axis][k]}")
     return table, clearance
 
 
@@ -511,12 +517,12 @@ def load_tuning(path) -> TuningSpec:
             raise ConfigError(f"{path}: [{where}] targets: no targets for this case (give [targets.<axis>])")
         scen = dataclasses.replace(scenario, setpoint=as_float(setpoint, dtype), current=as_float(current, dtype))
         cases.append((str(c.get("name", f"case{i}")), scen, Targets.from_dict(table, clr, dtype)))
-    plants = [("nominal", vehicle)]
+    vdoc = {**_SECTIONS["vehicle"], **doc.get("vehicle", {})}
+    plants = [(str(vdoc["coefficients"]), vehicle)]  # named as the file names the set
     sets = t["robust_coefficient_sets"]
     if not isinstance(sets, list) or any(n not in COEFFICIENT_SETS for n in sets):
         raise ConfigError(f"{path}: [tuning] robust_coefficient_sets: expected names from "
                           f"{', '.join(COEFFICIENT_SETS)}, got {sets!r}")
-    vdoc = {**_SECTIONS["vehicle"], **doc.get("vehicle", {})}
     for name in sets:
         plants.append((name, vehicle_from_table(path, {**vdoc, "coefficients": name})))
     seeds = t["seeds"]
@@ -534,6 +540,9 @@ def load_tuning(path) -> TuningSpec:
                           effort_weight=num("effort_weight", nonnegative=True),
                           tracking_weight=num("tracking_weight", nonnegative=True),
                           hold_weight=num("hold_weight", nonnegative=True),
+                          envelope_weight=num("envelope_weight", nonnegative=True),
+                          hinge_weight=num("hinge_weight", nonnegative=True),
+                          pump_weight=num("pump_weight", nonnegative=True),
                           aggregate=t["aggregate"], cvar_alpha=num("cvar_alpha", positive=True))
     except ValueError as exc:
         raise ConfigError(f"{path}: [tuning] {str(exc).removeprefix('tuning.')}") from None
@@ -545,4 +554,14 @@ def load_tuning(path) -> TuningSpec:
         robust_settle_factor=num("robust_settle_factor", positive=True),
         robust_overshoot_pct=num("robust_overshoot_pct", positive=True),
         check_every=_count(path, "[tuning] check_every", t["check_every"]),
-        stop_at_target=_bool(path, "[tuning] stop_at_target", t["stop_at_target"]))
+        stop_at_target=_bool(path, "[tuning] stop_at_target", t["stop_at_target"]),
+        method=_method(path, t["method"]))
+
+
+TUNE_METHODS = ("lm", "adam", "cma")
+
+
+def _method(path, value):
+    if value not in TUNE_METHODS:
+        raise ConfigError(f"{path}: [tuning] method: expected one of {', '.join(TUNE_METHODS)}, got {value!r}")
+    return value

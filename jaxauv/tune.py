@@ -47,6 +47,10 @@ NTS_MAX = 1.9
 I_FLOOR = 1e-3
 """A free integral gain that starts at 0 starts here (log-parameterised) [1/(unit s)]."""
 STEP_TOL = 1e-9
+DEFAULT_BAND_PCT = 2.0
+"""Settling band when a target file gives none [% of the step] (MATLAB's stepinfo default)."""
+PUMP_WINDOW_S = 20.0
+"""Pump activity is measured over the last this many seconds of a run [s]."""
 HOLD_SCALE = (0.01, 0.005, 0.005, math.radians(0.5), math.radians(0.5))
 """Error per axis (AXES order, SI) that costs ``hold_weight`` on an axis a case does not step:
 1 cm/s, 5 mm, 0.5 deg.  Without it the tuner let surge drift with the current (less Munk moment)."""
@@ -63,11 +67,26 @@ class Targets(eqx.Module):
     """Largest allowed 10-90 % rise time [s]."""
     min_clearance_m: jax.Array
     """() smallest allowed hull-to-wall gap [m]; 0 means "no contact"."""
+    settling_band_pct: jax.Array = None
+    """Half-width of the settling band each settling time is measured with [% of the step]
+    (default 2, MATLAB's ``stepinfo``)."""
+
+    def __post_init__(self):
+        if self.settling_band_pct is None:
+            self.settling_band_pct = jnp.full(jnp.shape(self.overshoot_pct), DEFAULT_BAND_PCT,
+                                              jnp.asarray(self.overshoot_pct).dtype)
+
+    def __check_init__(self):
+        band = np.asarray(self.settling_band_pct) if not isinstance(self.settling_band_pct, jax.core.Tracer) else None
+        if band is not None and not np.all((band > 0) & (band < 100)):
+            raise ValueError(f"targets.settling_band_pct must lie in (0, 100) %, got {band}")
 
     @classmethod
     def from_dict(cls, table: dict, min_clearance_m: float = 0.0, dtype=None) -> "Targets":
-        """From ``{axis: {"overshoot_pct":.., "settling_time_s":.., "rise_time_s":..}}`` (any subset)."""
+        """From ``{axis: {"overshoot_pct":.., "settling_time_s":.., "rise_time_s":..,
+        "settling_band_pct":..}}`` (any subset; the band defaults to 2 %)."""
         cols = {k: np.full(len(AXES), np.inf) for k in ("overshoot_pct", "settling_time_s", "rise_time_s")}
+        cols["settling_band_pct"] = np.full(len(AXES), DEFAULT_BAND_PCT)
         for axis, body in table.items():
             for k, v in body.items():
                 cols[k][AXES.index(axis)] = float(v)
@@ -80,7 +99,8 @@ class Targets(eqx.Module):
         has = jnp.isfinite(self.settling_time_s) | jnp.isfinite(self.overshoot_pct)
         return Targets(overshoot_pct=jnp.where(has, overshoot_pct, jnp.inf).astype(self.overshoot_pct.dtype),
                        settling_time_s=self.settling_time_s * settle_factor,
-                       rise_time_s=self.rise_time_s * settle_factor, min_clearance_m=self.min_clearance_m)
+                       rise_time_s=self.rise_time_s * settle_factor, min_clearance_m=self.min_clearance_m,
+                       settling_band_pct=self.settling_band_pct)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,12 +113,25 @@ class LossConfig:
     """The loss aims at ``margin * target`` so the hard verification has room [-]."""
     effort_weight: float = 0.01
     """Weight of the mean squared PID output [-]."""
-    tracking_weight: float = 0.05
-    """Weight of the mean |error| / |step| of stepped axes (dense gradient where hinges are flat) [-]."""
+    tracking_weight: float = 1.0
+    """Weight of the mean squared gap between a stepped axis's normalised response and the
+    second-order reference response that meets its targets with margin (:func:`reference_response`) [-]."""
+    envelope_weight: float = 100.0
+    """Weight of the mean squared excursion (units of the step) outside the overshoot bound and,
+    after margin x the settle target, outside the settling band (both shrunk by ``margin``) [-]."""
+    hinge_weight: float = 0.0
+    """Weight of the squared hinges on the smooth overshoot, settling and rise times [-].  Off by
+    default: the smooth settling time is nearly piecewise constant in the gains, and with it on
+    Levenberg-Marquardt stalled on the hinge (perfect-sensing pitch/yaw, 8 gains: cost 0.16,
+    settle 7.7 s against 6) where the envelopes alone met every target in 4 steps."""
     wall_weight: float = 10.0
     """Weight of the wall-clearance hinge [-]."""
     hold_weight: float = 0.01
-    """Weight of the mean |error| / HOLD_SCALE of the axes a case does not step (they must stay put) [-]."""
+    """Weight of the mean squared error / HOLD_SCALE of the axes a case does not step (they must stay put) [-]."""
+    pump_weight: float = 0.0
+    """Weight of the mean squared change of each pump's flow per control period (fraction of full
+    flow) while holding: after the member's largest settle target, or over the last
+    PUMP_WINDOW_S if it has none [-]."""
     aggregate: str = "mean"
     """How batch members combine: mean | cvar | max."""
     vectorised: bool = False
@@ -117,6 +150,11 @@ class LossConfig:
             raise ValueError(f"tuning.margin must lie in (0, 1], got {self.margin}")
         if not self.width > 0:
             raise ValueError(f"tuning.width must be > 0, got {self.width}")
+        for k in ("effort_weight", "tracking_weight", "envelope_weight", "hinge_weight", "wall_weight",
+                  "hold_weight", "pump_weight"):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"tuning.{k} must be finite and >= 0, got {v}")
 
 
 def axis_signals(traj) -> jax.Array:
@@ -132,38 +170,100 @@ class SoftMetrics(typing.NamedTuple):
     effort: jax.Array
 
 
-def _hinge(value, target, scale):
-    # squared hinge, relative to the target; no target (inf) gives exactly 0
-    has = jnp.isfinite(target)
-    excess = jnp.maximum(value - jnp.where(has, target, 0.0), 0.0) / scale
-    return jnp.where(has, jnp.square(excess), 0.0)
+def reference_response(t, overshoot_pct, settling_time_s, band_pct):
+    """Unit step response of the second-order system with this overshoot and this settling time.
+
+    Damping from the overshoot, ``zeta = -ln(OS) / sqrt(pi^2 + ln(OS)^2)`` (OS
+    clipped to [0.1, 50] %, 1.5 % where there is no overshoot target), natural
+    frequency from the envelope ``exp(-zeta wn t) / sqrt(1 - zeta^2)`` reaching
+    the band at the settling time.  Element-wise in the targets (broadcasts).
+    """
+    os_ = jnp.clip(jnp.where(jnp.isfinite(overshoot_pct), overshoot_pct, 1.5), 0.1, 50.0) / 100.0
+    lo = jnp.log(os_)
+    zeta = -lo / jnp.sqrt(jnp.pi ** 2 + lo ** 2)
+    root = jnp.sqrt(1.0 - zeta ** 2)
+    ts = jnp.where(jnp.isfinite(settling_time_s), settling_time_s, 1.0)
+    sigma = -jnp.log(band_pct / 100.0 * root) / ts
+    wd = sigma * root / zeta
+    tt = t - t[0]
+    return 1.0 - jnp.exp(-sigma * tt) * (jnp.cos(wd * tt) + zeta / root * jnp.sin(wd * tt))
 
 
-def case_loss(traj, targets: Targets, cfg: LossConfig):
-    """Loss of one rollout against its targets, and the soft metrics it saw."""
+def hold_mask(t, targets: Targets):
+    """(N,) the samples where the vehicle holds: after the largest settle target, else the last PUMP_WINDOW_S."""
+    ts = jnp.where(jnp.isfinite(targets.settling_time_s), targets.settling_time_s, -jnp.inf)
+    start = jnp.max(ts)
+    start = jnp.where(jnp.isfinite(start), t[0] + start, t[-1] - PUMP_WINDOW_S)
+    return t >= start - 1e-9
+
+
+def case_residuals(traj, targets: Targets, cfg: LossConfig, max_flow):
+    """Residual vector of one rollout against its targets (loss = sum of squares), and its soft metrics.
+
+    Every block is scaled so that its sum of squares is its weight times a
+    mean over samples: (a) tracking of the reference response on stepped axes
+    that have a settle target, hold error on the axes not stepped; (b) the
+    overshoot and settle envelopes; the smooth-metric hinges; (c) PID output
+    and, while holding, each pump's flow change per control period
+    (``max_flow`` [m^3/s] normalises it); (d) the wall hinge.  Blocks that do
+    not apply are exact zeros, so the vector's length is static.
+    """
     y = axis_signals(traj)
+    n = y.shape[0]
+    dtype = y.dtype
     y0, yf = y[0], traj.setpoint[-1]
     stepped = jnp.abs(yf - y0) > STEP_TOL
-    soft = jax.vmap(lambda yk, a, b: soft_step_info(traj.t, yk, a, b, width=cfg.width),
-                    in_axes=(1, 0, 0))(y, y0, yf)
+    band = targets.settling_band_pct.astype(dtype)
+    soft = jax.vmap(lambda yk, a, b, bd: soft_step_info(traj.t, yk, a, b, width=cfg.width, settling_threshold=bd),
+                    in_axes=(1, 0, 0, 0))(y, y0, yf, band / 100.0)
     m = cfg.margin
-    pen = (_hinge(soft.overshoot, m * targets.overshoot_pct, jnp.maximum(targets.overshoot_pct, 1.0))
-           + _hinge(soft.settling_time, m * targets.settling_time_s, targets.settling_time_s)
-           + _hinge(soft.rise_time, m * targets.rise_time_s, targets.rise_time_s))
+    hinges = jnp.stack([
+        _hinge_residual(soft.overshoot, m * targets.overshoot_pct, jnp.maximum(targets.overshoot_pct, 1.0)),
+        _hinge_residual(soft.settling_time, m * targets.settling_time_s, targets.settling_time_s),
+        _hinge_residual(soft.rise_time, m * targets.rise_time_s, targets.rise_time_s)])
+    hinges = jnp.where(stepped, hinges, 0.0) * math.sqrt(cfg.hinge_weight)
     step = jnp.where(stepped, yf - y0, 1.0)
-    tracking = jnp.mean(jnp.abs((y - traj.setpoint) / step), axis=0)
-    hold = jnp.mean(jnp.abs(y - traj.setpoint), axis=0) / jnp.asarray(HOLD_SCALE, y.dtype)
-    per_axis = jnp.where(stepped, pen + cfg.tracking_weight * tracking, cfg.hold_weight * hold)
+    z = (y - y0) / step  # (N, 5) normalised response, 1 = the setpoint
+    has_ts = jnp.isfinite(targets.settling_time_s)
+    ref = jax.vmap(lambda o, ts, bd: reference_response(traj.t, m * o, m * ts, m * bd), out_axes=1)(
+        targets.overshoot_pct, targets.settling_time_s, band)
+    track = jnp.where(has_ts, z - ref, 0.0)
+    hold = (y - traj.setpoint) / jnp.asarray(HOLD_SCALE, dtype)
+    w = lambda weight, count: math.sqrt(weight / count)  # noqa: E731 - sum of squares = weight x mean
+    first = jnp.where(stepped, w(cfg.tracking_weight, n) * track, w(cfg.hold_weight, n) * hold)
+    os_lim = 1.0 + m * jnp.where(jnp.isfinite(targets.overshoot_pct), targets.overshoot_pct, jnp.inf) / 100.0
+    env_os = jnp.where(stepped & jnp.isfinite(targets.overshoot_pct), jnp.maximum(z - os_lim, 0.0), 0.0)
+    late = (traj.t - traj.t[0])[:, None] >= m * jnp.where(has_ts, targets.settling_time_s, jnp.inf)
+    env_ts = jnp.where(stepped & late, jnp.maximum(jnp.abs(z - 1.0) - m * band / 100.0, 0.0), 0.0)
+    env = w(cfg.envelope_weight, n) * jnp.concatenate([env_os, env_ts], axis=1)
+    effort = w(cfg.effort_weight, 5 * n) * traj.command
+    quiet = hold_mask(traj.t, targets)[1:, None]
+    dq = jnp.diff(traj.pump_flows, axis=0) / max_flow
+    n_hold = jnp.maximum(jnp.sum(quiet), 1).astype(dtype)
+    pumps = jnp.where(quiet, dq, 0.0) * jnp.sqrt(cfg.pump_weight / (7.0 * n_hold))
     clearance = soft_min(traj.wall_clearance, 1e-3)
-    wall = jnp.square(jnp.maximum(targets.min_clearance_m + 0.01 - clearance, 0.0) / 0.01)
-    effort = control_effort(traj.command)
-    loss = jnp.sum(per_axis) + cfg.effort_weight * effort + cfg.wall_weight * wall
+    wall = math.sqrt(cfg.wall_weight) * jnp.maximum(targets.min_clearance_m + 0.01 - clearance, 0.0) / 0.01
+    r = jnp.concatenate([hinges.ravel(), first.ravel(), env.ravel(), effort.ravel(), pumps.ravel(), wall[None]])
     nan = jnp.nan
     metrics = SoftMetrics(overshoot_pct=jnp.where(stepped, soft.overshoot, nan),
                           settling_time_s=jnp.where(stepped, soft.settling_time, nan),
                           rise_time_s=jnp.where(stepped, soft.rise_time, nan),
-                          min_clearance_m=clearance, effort=effort)
-    return loss, metrics
+                          min_clearance_m=clearance, effort=control_effort(traj.command))
+    return r, metrics
+
+
+def _hinge_residual(value, target, scale):
+    # hinge relative to the target; no target (inf) gives exactly 0
+    has = jnp.isfinite(target)
+    return jnp.where(has, jnp.maximum(value - jnp.where(has, target, 0.0), 0.0) / scale, 0.0)
+
+
+def case_loss(traj, targets: Targets, cfg: LossConfig, max_flow=None):
+    """Loss of one rollout against its targets (the sum of squares of :func:`case_residuals`)."""
+    if max_flow is None:
+        max_flow = 3.0e-5
+    r, metrics = case_residuals(traj, targets, cfg, max_flow)
+    return jnp.sum(jnp.square(r)), metrics
 
 
 def aggregate(losses, cfg: LossConfig):
@@ -272,14 +372,29 @@ def for_gradients(scenario: Scenario, *, horizon_ticks: int | None = None) -> Sc
                                ticks=scenario.ticks if horizon_ticks is None else horizon_ticks)
 
 
-def batch_losses(gains: Gains, batch: Batch, cfg: LossConfig, gradient_window=None):
-    """(B,) member losses and their soft metrics for one gain set (un-jitted)."""
+def batch_member_residuals(gains: Gains, batch: Batch, cfg: LossConfig, gradient_window=None):
+    """(B, R) residual vectors of the members and their soft metrics for one gain set (un-jitted)."""
     def one(v, s, k, t):
         traj = rollout(v, gains, s, key=k, vectorised=cfg.vectorised, gradient_window=gradient_window)
-        return case_loss(traj, t, cfg)
+        return case_residuals(traj, t, cfg, v.pumps.max_flow)
     key_axis = None if batch.keys is None else 0
     return jax.vmap(one, in_axes=(0, 0, key_axis, 0))(batch.vehicles, batch.scenarios, batch.keys,
                                                       batch.targets)
+
+
+def batch_losses(gains: Gains, batch: Batch, cfg: LossConfig, gradient_window=None):
+    """(B,) member losses (sums of squares of their residuals) and their soft metrics (un-jitted)."""
+    r, metrics = batch_member_residuals(gains, batch, cfg, gradient_window)
+    return jnp.sum(jnp.square(r), axis=1), metrics
+
+
+def batch_residuals(theta, gmap: "GainMap", batch: Batch, cfg: LossConfig):
+    """All members' residuals as one vector, scaled so that its sum of squares is the mean aggregate."""
+    if cfg.aggregate != "mean":
+        raise ValueError(f"tuning.aggregate = {cfg.aggregate!r} is not a sum of squares: least squares "
+                         "methods (lm) need aggregate = \"mean\"")
+    r, _ = batch_member_residuals(gmap.gains(theta), batch, cfg)
+    return (r / math.sqrt(batch.size)).ravel()
 
 
 _TRACES = {"loss": 0}
@@ -297,7 +412,19 @@ def loss_trace_count() -> int:
     return _TRACES["loss"]
 
 
+def _residuals_and_jacobian(theta, gmap, batch, cfg):
+    # forward mode over the <= 20 free log-gains: no trajectory is stored for a reverse pass
+    _TRACES["loss"] += 1
+    def f(th):
+        r = batch_residuals(th, gmap, batch, cfg)
+        return r, r  # one rollout: the residual rides along as the aux output
+    jac, r = jax.jacfwd(f, has_aux=True)(theta)
+    return r, jac
+
+
 # module level, so repeated tunes of the same shapes reuse one compilation
+_lm_jacobian = eqx.filter_jit(_residuals_and_jacobian)
+_lm_residuals = eqx.filter_jit(batch_residuals)
 _loss_and_grad = eqx.filter_jit(jax.value_and_grad(batch_loss, has_aux=True))
 _population_loss = eqx.filter_jit(
     lambda thetas, gmap, batch, cfg: jax.vmap(lambda th: batch_loss(th, gmap, batch, cfg)[0])(thetas))
@@ -310,40 +437,82 @@ class HardReport(typing.NamedTuple):
 
     overshoot_pct: np.ndarray
     settling_time_s: np.ndarray
+    """Settling time in each member's own band (``settling_band_pct``)."""
     rise_time_s: np.ndarray
     min_clearance_m: np.ndarray
     wall_contact: np.ndarray
     meets: np.ndarray
     """(B,) the member meets all its targets."""
     labels: tuple
+    settling_band_pct: np.ndarray = None
+    """(B, 5) the band each settling time was measured in [% of the step]."""
+    pump_activity_pct: np.ndarray = None
+    """(B, 7) RMS change of each pump's flow per control period over the last PUMP_WINDOW_S [% of full flow]."""
+    targets: object = None
+    """The members' :class:`Targets` (numpy leaves), for printing each figure beside its target."""
 
     @property
     def all_met(self) -> bool:
         return bool(np.all(self.meets))
 
+    def excess(self) -> float:
+        """How far the members are from their targets: sum of relative excesses (0 when all are met).
+
+        Overshoot above target / max(target, 1 %), settling and rise time above
+        target / target (never settled counts as twice the target), contact 1.
+        Orders hard reports with the same number of members meeting.
+        """
+        t = self.targets
+        tot = 0.0
+        for val, targ, floor, never in ((self.overshoot_pct, t.overshoot_pct, 1.0, 0.0),
+                                        (self.settling_time_s, t.settling_time_s, 0.0, 2.0),
+                                        (self.rise_time_s, t.rise_time_s, 0.0, 2.0)):
+            targ = np.asarray(targ, np.float64)
+            has = np.isfinite(targ) & np.isfinite(self.overshoot_pct)  # stepped axes with a target
+            v = np.where(np.isnan(val), never * np.where(np.isfinite(targ), targ, 0.0), val)
+            over = np.where(has, np.maximum(v - np.where(has, targ, 0.0), 0.0)
+                            / np.maximum(np.where(has, targ, 1.0), floor if floor else 1e-9), 0.0)
+            tot += float(np.sum(over))
+        return tot + float(np.sum(self.wall_contact))
+
+    def score(self) -> tuple:
+        """Larger is better: (members meeting, -excess)."""
+        return (int(np.sum(self.meets)), -self.excess())
+
+
+def pump_activity(t, pump_flows, max_flow, window_s: float = PUMP_WINDOW_S):
+    """(7,) RMS change of each pump's flow per control period over the last ``window_s`` [% of full flow]."""
+    last = t[1:] >= t[-1] - window_s + 1e-9
+    dq = jnp.diff(pump_flows, axis=0) / max_flow
+    n = jnp.maximum(jnp.sum(last), 1)
+    return 100.0 * jnp.sqrt(jnp.sum(jnp.where(last[:, None], jnp.square(dq), 0.0), axis=0) / n)
+
 
 @eqx.filter_jit
-def _hard_batch(gains, vehicles, scenarios, keys, vectorised=False):
-    def one(v, s, k):
+def _hard_batch(gains, vehicles, scenarios, keys, bands, vectorised=False):
+    def one(v, s, k, band):
         traj = rollout(v, gains, s, key=k, vectorised=vectorised)
         y = axis_signals(traj)
         y0, yf = y[0], traj.setpoint[-1]
-        info = jax.vmap(lambda yk, a, b: step_info(traj.t, yk, a, b), in_axes=(1, 0, 0))(y, y0, yf)
+        info = jax.vmap(lambda yk, a, b, bd: step_info(traj.t, yk, a, b, settling_threshold=bd),
+                        in_axes=(1, 0, 0, 0))(y, y0, yf, band / 100.0)
         stepped = jnp.abs(yf - y0) > STEP_TOL
         finite = jnp.all(jnp.isfinite(traj.eta)) & jnp.all(jnp.isfinite(traj.nu))
-        return info, stepped, jnp.min(traj.wall_clearance), finite
+        activity = pump_activity(traj.t, traj.pump_flows, v.pumps.max_flow)
+        return info, stepped, jnp.min(traj.wall_clearance), finite, activity
     key_axis = None if keys is None else 0
-    return jax.vmap(one, in_axes=(0, 0, key_axis))(vehicles, scenarios, keys)
+    return jax.vmap(one, in_axes=(0, 0, key_axis, 0))(vehicles, scenarios, keys, bands)
 
 
 def verify(gains: Gains, batch: Batch, *, vectorised: bool | None = None) -> HardReport:
     """Run the batch on its own (hard, quantised) scenarios and check every target with step_info.
 
+    Settling times are measured in each member's ``settling_band_pct``.
     ``vectorised`` picks the plant layout (default: the batched one from 512 members up).
     """
     vec = batch.size >= 512 if vectorised is None else vectorised
-    info, stepped, clearance, finite = jax.device_get(_hard_batch(gains, batch.vehicles, batch.scenarios,
-                                                                  batch.keys, vec))
+    info, stepped, clearance, finite, activity = jax.device_get(
+        _hard_batch(gains, batch.vehicles, batch.scenarios, batch.keys, batch.targets.settling_band_pct, vec))
     t = jax.device_get(batch.targets)
     stepped = np.asarray(stepped)
     nan = np.nan
@@ -359,7 +528,9 @@ def verify(gains: Gains, batch: Batch, *, vectorised: bool | None = None) -> Har
     meets = (np.all(ok_os & ok_ts & ok_tr, axis=1) & ~contact & (clearance >= np.asarray(t.min_clearance_m))
              & np.asarray(finite))
     return HardReport(overshoot_pct=os_, settling_time_s=ts, rise_time_s=tr, min_clearance_m=clearance,
-                      wall_contact=contact, meets=meets, labels=batch.labels)
+                      wall_contact=contact, meets=meets, labels=batch.labels,
+                      settling_band_pct=np.asarray(t.settling_band_pct, np.float64),
+                      pump_activity_pct=np.asarray(activity, np.float64), targets=t)
 
 
 # ---------------------------------------------------------------- the optimiser
@@ -374,6 +545,39 @@ class TuneResult:
     """Hard-logic verification of the returned gains."""
     reached: dict | None
     """{step, seconds, rollouts} when the hard check first met every target, else None."""
+    start_report: HardReport | None = None
+    """Hard-logic verification of the starting gains."""
+    improved: bool = True
+    """Whether the returned gains verified better than the start (False: the start is returned)."""
+    method: str = "adam"
+
+
+class BestKept:
+    """The best hard-verified parameters seen, starting with the start's (a tuner never returns worse).
+
+    "Better" is :meth:`HardReport.score`: more members meeting their targets,
+    then a smaller total excess over the targets.
+    """
+
+    def __init__(self, gmap: GainMap, verify_batch: Batch, theta0):
+        self.gmap, self.batch = gmap, verify_batch
+        self.theta0 = np.asarray(theta0)
+        # the start is gmap.base itself: hand those back bit for bit, not through exp(log(.))
+        self.start_is_base = bool(np.array_equal(self.theta0, np.asarray(gmap.theta0())))
+        self.start = self.report = verify(gmap.gains(jnp.asarray(theta0, gmap.base.P.dtype)), verify_batch)
+        self.theta = self.theta0
+        self.checks = 1
+
+    def check(self, theta) -> HardReport:
+        rep = verify(self.gmap.gains(jnp.asarray(theta, self.gmap.base.P.dtype)), self.batch)
+        self.checks += 1
+        if rep.score() > self.report.score():
+            self.theta, self.report = np.asarray(theta), rep
+        return rep
+
+    @property
+    def improved(self) -> bool:
+        return self.report is not self.start
 
 
 def _finite(tree) -> bool:
@@ -473,8 +677,9 @@ def tune(gmap: GainMap, train: Batch, cfg: LossConfig, *, steps: int, learning_r
     """Minimise the surrogate loss over ``train``; verify on ``verify_batch`` (see :func:`optimise`).
 
     ``progress`` receives the batch's :class:`SoftMetrics` as its ``aux``.
-    Returns the first gains that met every hard target if any did, else the
-    lowest-loss gains, with their hard report.
+    With ``verify_batch``, returns the best hard-verified gains seen
+    (:class:`BestKept`: the start's if nothing beat them), with their hard
+    report; without, the first that met the check or the lowest-loss ones.
     """
     dtype = gmap.base.P.dtype
 
@@ -482,22 +687,32 @@ def tune(gmap: GainMap, train: Batch, cfg: LossConfig, *, steps: int, learning_r
         (loss, (_, metrics)), grad = _loss_and_grad(theta, gmap, train, cfg, gradient_window)
         return (loss, metrics), grad
 
+    start = gmap.theta0() if theta0 is None else jnp.asarray(theta0, dtype)
+    kept = None if verify_batch is None else BestKept(gmap, verify_batch, start)
+
     def check(theta):
-        return verify(gmap.gains(theta), verify_batch).all_met
+        return kept.check(theta).all_met
 
     final, history, reached = optimise(
-        value_and_grad, gmap.theta0() if theta0 is None else jnp.asarray(theta0, dtype), steps=steps,
+        value_and_grad, start, steps=steps,
         learning_rate=learning_rate, clip_norm=clip_norm, check=None if verify_batch is None else check,
         check_every=check_every, stop_at_target=stop_at_target, rollouts_per_step=train.size,
         rollouts_per_check=0 if verify_batch is None else verify_batch.size, checkpoint=checkpoint,
         checkpoint_every=checkpoint_every, resume=resume, progress=progress, max_seconds=max_seconds)
-    return _result(gmap, final, history, reached, verify_batch)
+    return _result(gmap, final, history, reached, kept, "adam")
 
 
-def _result(gmap: GainMap, theta, history, reached, verify_batch) -> TuneResult:
-    gains = gmap.gains(jnp.asarray(theta, gmap.base.P.dtype))
-    report = None if verify_batch is None else verify(gains, verify_batch)
-    return TuneResult(theta=theta, gains=gains, history=history, report=report, reached=reached)
+def _result(gmap: GainMap, theta, history, reached, kept: BestKept | None, method: str) -> TuneResult:
+    """The result: with a hard check, the best hard-verified parameters (the last ones checked too)."""
+    if kept is None:
+        gains = gmap.gains(jnp.asarray(theta, gmap.base.P.dtype))
+        return TuneResult(theta=np.asarray(theta), gains=gains, history=history, report=None, reached=reached,
+                          method=method)
+    kept.check(theta)
+    gains = (gmap.base if not kept.improved and kept.start_is_base
+             else gmap.gains(jnp.asarray(kept.theta, gmap.base.P.dtype)))
+    return TuneResult(theta=kept.theta, gains=gains, history=history, report=kept.report, reached=reached,
+                      start_report=kept.start, improved=kept.improved, method=method)
 
 
 # ---------------------------------------------------------------- checkpoints
@@ -541,6 +756,66 @@ def load_checkpoint(path, theta_like, state_like):
             meta["reached"], meta["seconds"])
 
 
+# ---------------------------------------------------------------- Levenberg-Marquardt
+
+def lm_tune(gmap: GainMap, train: Batch, cfg: LossConfig, *, steps: int, verify_batch: Batch | None = None,
+            check_every: int = 1, stop_at_target: bool = False, theta0=None, max_seconds: float | None = None,
+            options=None, progress=None) -> TuneResult:
+    """Levenberg-Marquardt (:mod:`jaxauv.lm`) on the members' residuals, Jacobian by ``jax.jacfwd``.
+
+    Each iteration is one compiled call for the residuals and their Jacobian
+    with respect to the free log-gains (forward mode, stores no trajectory)
+    plus one forward call per trial step.  ``steps`` counts accepted steps;
+    every ``check_every`` of them the current gains are verified on the hard
+    logic and the best kept (:class:`BestKept`).  Needs ``aggregate = "mean"``.
+    ``progress(step, cost, None, damping)`` runs after every accepted step.
+    """
+    from .lm import LMOptions, levenberg_marquardt
+
+    dtype = gmap.base.P.dtype
+    x0 = np.asarray(gmap.theta0() if theta0 is None else theta0, np.float64)
+    kept = None if verify_batch is None else BestKept(gmap, verify_batch, x0)
+    counts = {"rollouts": 0}
+    # forward-rollout equivalents are measured by the caller; here a Jacobian counts its members once per
+    # tangent plus the primal, a trial once per member
+    per_jac = train.size * (gmap.size + 1)
+
+    def rj(x):
+        counts["rollouts"] += per_jac
+        r, jac = _lm_jacobian(jnp.asarray(x, dtype), gmap, train, cfg)
+        return jax.device_get((r, jac))
+
+    def res(x):
+        counts["rollouts"] += train.size
+        return jax.device_get(_lm_residuals(jnp.asarray(x, dtype), gmap, train, cfg))
+
+    history, state = [], {"reached": None}
+    t0 = time.perf_counter()
+
+    def callback(step, x, cost):
+        entry = {"step": step, "loss": cost, "accepted": True, "theta": np.asarray(x).tolist(),
+                 "seconds": time.perf_counter() - t0, "rollouts": counts["rollouts"]}
+        if kept is not None and state["reached"] is None and step > 0 and step % check_every == 0:
+            rep = kept.check(x)
+            counts["rollouts"] += verify_batch.size
+            entry["rollouts"] = counts["rollouts"]
+            if rep.all_met:
+                state["reached"] = {"step": step, "seconds": time.perf_counter() - t0,
+                                    "rollouts": counts["rollouts"], "theta": np.asarray(x).tolist()}
+        history.append(entry)
+        if progress is not None and step > 0:
+            progress(step - 1, cost, None, float("nan"))
+        return bool(stop_at_target and state["reached"] is not None)
+
+    out = levenberg_marquardt(rj, res, x0, max_iterations=steps, options=options or LMOptions(),
+                              callback=callback, max_seconds=max_seconds)
+    for h in history:
+        h["stopped"] = None
+    if history:
+        history[-1]["stopped"] = out.stopped
+    return _result(gmap, out.x, history, state["reached"], kept, "lm")
+
+
 # ---------------------------------------------------------------- gradient-free baseline
 
 def cma_tune(gmap: GainMap, train: Batch, cfg: LossConfig, *, max_evaluations: int, sigma0: float = 0.5,
@@ -564,6 +839,7 @@ def cma_tune(gmap: GainMap, train: Batch, cfg: LossConfig, *, max_evaluations: i
     history, reached, rollouts, gen = [], None, 0, 0
     best = (np.inf, x0)
     dtype = gmap.base.P.dtype
+    kept = None if verify_batch is None else BestKept(gmap, verify_batch, x0)
     t0 = time.perf_counter()
     while not es.stop() and (max_seconds is None or time.perf_counter() - t0 < max_seconds):
         xs = es.ask()
@@ -578,7 +854,7 @@ def cma_tune(gmap: GainMap, train: Batch, cfg: LossConfig, *, max_evaluations: i
         entry = {"step": gen, "loss": float(vals[i]), "accepted": True, "theta": best[1].tolist(),
                  "seconds": time.perf_counter() - t0, "rollouts": rollouts}
         if verify_batch is not None and reached is None and gen % check_every == 0:
-            rep = verify(gmap.gains(jnp.asarray(best[1], dtype)), verify_batch)
+            rep = kept.check(best[1])
             rollouts += verify_batch.size
             entry["rollouts"] = rollouts
             if rep.all_met:
@@ -587,8 +863,7 @@ def cma_tune(gmap: GainMap, train: Batch, cfg: LossConfig, *, max_evaluations: i
         history.append(entry)
         if reached is not None and stop_at_target:
             break
-    final = np.asarray(reached["theta"]) if reached is not None else best[1]
-    return _result(gmap, final, history, reached, verify_batch)
+    return _result(gmap, best[1], history, reached, kept, "cma")
 
 
 def problem_from_spec(spec, gains: Gains):

@@ -159,27 +159,62 @@ check_every = 2
 """
 
 
+# 8 s of a 5 deg pitch step, perfect sensing: the hand-tuned gains overshoot 9.2 % and do not settle
+# in the 2 % band within the run; the recommended ones meet these targets (1.2 %, 4.8 s)
+TUNE8_TOML = (TUNE_TOML.replace("duration_s = 2.0", "duration_s = 8.0")
+              .replace("settling_time_s = 1.0", "settling_time_s = 6.0"))
+HAND = str(__import__("pathlib").Path(__file__).resolve().parents[1] / "experiments" / "gains" / "hand_tuned.json")
+
+
 def test_cli_tune_writes_gains_figures_and_report(tmp_path, capsys):
     from jaxauv.cli import main
 
     path = tmp_path / "t.toml"
-    path.write_text(TUNE_TOML)
+    path.write_text(TUNE8_TOML.replace("steps = 3", "steps = 6\nstop_at_target = true"))
     out, plots = tmp_path / "gains.json", tmp_path / "plots"
     from jaxauv.tune import loss_trace_count
 
     traces = loss_trace_count()
-    assert main(["tune", "--scenario", str(path), "--out", str(out), "--plots", str(plots)]) == 0
-    assert loss_trace_count() - traces <= 1  # the loss is traced once, not once per optimiser step
+    assert main(["tune", "--scenario", str(path), "--out", str(out), "--plots", str(plots), "--gains", HAND]) == 0
+    assert loss_trace_count() - traces <= 2  # residuals+Jacobian and trial residuals: once each, not per step
     tuned = io.load_gains(str(out))
-    base = io.recommended_gains()
+    base = io.load_gains(HAND)
     np.testing.assert_array_equal(np.asarray(tuned.P)[:3], np.asarray(base.P)[:3])  # only pitch was free
-    assert float(tuned.P[3]) != float(base.P[3])
-    assert {p.name for p in plots.iterdir()} == {"step_responses.png", "loss.png", "tuning.json"}
     import json
 
     report = json.loads((plots / "tuning.json").read_text())
-    assert report["steps"] == 3 and report["free_gains"] == ["pitch.P", "pitch.I", "pitch.D", "pitch.N"]
-    assert report["after"][0]["axis"] == "pitch" and "after:" in capsys.readouterr().out
+    assert report["method"] == "lm"  # the default: the fastest measured
+    assert report["free_gains"] == ["pitch.P", "pitch.I", "pitch.D", "pitch.N"]
+    after, before = report["after"][0], report["before"][0]
+    assert after["axis"] == "pitch" and after["plant"] == "paper"  # named as the file names the set
+    assert after["overshoot_target_pct"] == 5.0 and after["settling_target_s"] == 6.0
+    assert after["settling_band_pct"] == 2.0
+    assert before["settling_time_s"] is None and before["overshoot_pct"] > 9.0 and not before["meets"]
+    # LM meets both targets within its few steps, and says when
+    assert after["meets"] and after["overshoot_pct"] <= 5.0 and after["settling_time_s"] <= 6.0
+    assert report["improved"] and float(tuned.P[3]) != float(base.P[3])
+    assert report["reached"] is not None and report["reached"]["step"] <= 6
+    out_text = capsys.readouterr().out
+    assert "after:" in out_text and "<= 5]" in out_text and "2 % band" in out_text
+
+
+def test_cli_tune_never_writes_worse_gains(tmp_path, capsys):
+    # the start meets loose targets; Adam with a reckless learning rate wrecks the response, and the
+    # tuner must write the starting gains unchanged and say so
+    from jaxauv.cli import main
+
+    path = tmp_path / "t.toml"
+    path.write_text(TUNE8_TOML.replace("settling_time_s = 6.0", "settling_time_s = 6.0\nsettling_band_pct = 3.0")
+                    .replace("steps = 3", "steps = 4\nlearning_rate = 5.0")
+                    .replace("check_every = 2", "check_every = 1"))
+    out = tmp_path / "gains.json"
+    assert main(["tune", "--scenario", str(path), "--out", str(out), "--method", "adam"]) == 0
+    text = capsys.readouterr().out
+    assert "before: 1/1" in text and "writing the starting gains unchanged" in text
+    assert "3 % band" in text and "after: 1/1" in text
+    tuned, base = io.load_gains(str(out)), io.recommended_gains()
+    for k in "PIDN":
+        np.testing.assert_array_equal(np.asarray(getattr(tuned, k)), np.asarray(getattr(base, k)))
 
 
 @pytest.mark.parametrize("edit, key", [
@@ -188,6 +223,8 @@ def test_cli_tune_writes_gains_figures_and_report(tmp_path, capsys):
     ("settling_time_s = 1.0", "settling_time_s = -1.0"),
     ("[tuning]", "[tuning]\nwobble = 1"),
     ("[targets.pitch]", "[targets.rol]"),
+    ("settling_time_s = 1.0", "settling_time_s = 1.0\nsettling_band_pct = 100.0"),
+    ("steps = 3", "steps = 3\nmethod = \"newton\""),
 ])
 def test_cli_tune_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, edit, key):
     from jaxauv.cli import main

@@ -1,0 +1,72 @@
+"""The Levenberg-Marquardt solver on problems with known minima (numpy only, no rollouts)."""
+
+import numpy as np
+import pytest
+
+from jaxauv.lm import LMOptions, levenberg_marquardt, lm_step
+
+
+def _rosenbrock():
+    # r = (10 (x2 - x1^2), 1 - x1): |r|^2 is Rosenbrock's function, minimum 0 at (1, 1)
+    def r(x):
+        return np.array([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0]])
+
+    def rj(x):
+        return r(x), np.array([[-20.0 * x[0], 10.0], [-1.0, 0.0]])
+    return r, rj
+
+
+def test_rosenbrock_from_the_classic_start():
+    r, rj = _rosenbrock()
+    res = levenberg_marquardt(rj, r, [-1.2, 1.0], max_iterations=200, options=LMOptions(max_step=10.0))
+    np.testing.assert_allclose(res.x, [1.0, 1.0], atol=1e-6)
+    assert res.cost < 1e-12
+    # Gauss-Newton in the valley: far fewer steps than a first-order method needs (thousands)
+    assert res.steps < 40
+    # the sum of squares of the kept point never rises
+    kept = [h["cost"] for h in res.history if h["accepted"]]
+    assert all(b < a for a, b in zip(kept, kept[1:]))
+
+
+def test_linear_least_squares_matches_numpy_lstsq():
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(40, 6)) * np.array([1.0, 10.0, 0.1, 3.0, 1.0, 100.0])  # badly scaled columns
+    b = rng.normal(size=40)
+    x_ref = np.linalg.lstsq(A, b, rcond=None)[0]
+    res = levenberg_marquardt(lambda x: (A @ x - b, A), lambda x: A @ x - b, np.zeros(6), max_iterations=100,
+                              options=LMOptions(max_step=1e3, ftol=1e-14))
+    np.testing.assert_allclose(res.x, x_ref, rtol=1e-7, atol=1e-9)
+    assert res.cost == pytest.approx(float(np.sum((A @ x_ref - b) ** 2)), rel=1e-10)
+
+
+def test_step_limits_to_gauss_newton_and_to_scaled_gradient():
+    rng = np.random.default_rng(0)
+    J, r = rng.normal(size=(10, 3)), rng.normal(size=10)
+    gn = -np.linalg.solve(J.T @ J, J.T @ r)
+    np.testing.assert_allclose(lm_step(J, r, 1e-12), gn, rtol=1e-8)
+    # heavy damping: the step turns toward -D^{-1} J^T r / lam (Marquardt's scaled gradient)
+    lam = 1e8
+    np.testing.assert_allclose(lm_step(J, r, lam), -(J.T @ r) / np.diag(J.T @ J) / lam, rtol=1e-6)
+    clipped = lm_step(J, r, 1e-12, max_step=0.01)
+    np.testing.assert_allclose(clipped, np.clip(gn, -0.01, 0.01))  # per entry, not scaled as a whole
+
+
+def test_non_finite_trials_are_rejected_and_never_kept():
+    # minimum at x = 3 but the residual is NaN beyond 1.5: the solver must stop at the boundary side
+    def r(x):
+        return np.array([np.nan if x[0] > 1.5 else x[0] - 3.0])
+
+    res = levenberg_marquardt(lambda x: (r(x), np.ones((1, 1))), r, [0.0], max_iterations=50,
+                              options=LMOptions(max_step=10.0))
+    assert any(not h["accepted"] for h in res.history)
+    assert np.isfinite(res.cost) and res.x[0] <= 1.5 and res.x[0] > 1.0
+    with pytest.raises(ValueError, match="not finite"):
+        levenberg_marquardt(lambda x: (r(x), np.ones((1, 1))), r, [2.0])
+
+
+def test_callback_ends_the_run():
+    r, rj = _rosenbrock()
+    seen = []
+    res = levenberg_marquardt(rj, r, [-1.2, 1.0], max_iterations=200,
+                              callback=lambda k, x, c: seen.append(k) or k == 3)
+    assert seen == [0, 1, 2, 3] and res.stopped == "callback" and res.steps == 3
