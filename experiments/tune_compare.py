@@ -1,23 +1,32 @@
-"""Gradient (clipped Adam through the closed loop) vs CMA-ES on the same batch, rollout and targets.
+"""Levenberg-Marquardt, Adam and CMA-ES on the same batch, residual loss, rollout and hard check.
 
-    python experiments/tune_compare.py [--json] [--budget-s 300] [--check-every 5]
+    python experiments/tune_compare.py [--json] [--budget-s 240] [--check-every 5] [--methods lm,adam,cma]
 
 One process, one scenario batch (experiments/scenarios/table10.toml on the
-nominal paper vehicle: 5 deg pitch, 5 deg yaw and both, sensors on, noise
-seeds 0 and 1: 6 members), one loss and one
-hard-logic check; only the search differs.  Two problems: the 8 pitch and yaw
-gains free, then all 20 (the 12 others only act through the coupling, which
-is what makes the dimension grow without making the task easier).  Both
-methods start from the hand-tuned gains of the core issue; each JIT
-compilation is done before its clock starts (its time is printed
-separately).  "To target" means the hard check (hard logic, quantised
-sensors, step_info on the true state) meets every target of the batch; the
-check's rollouts are counted for both.  A method that does not reach the
-target within the budget reports null.
+nominal paper vehicle: 5 deg pitch, 5 deg yaw and both, sensors on, 5 % band,
+noise seeds 0 and 1: 6 members), one loss and one hard-logic check; only the
+search differs.  The loss is the sum of squares of the residual vector
+(jaxauv.tune.case_residuals): Levenberg-Marquardt works on the residuals
+themselves (Jacobian by forward mode), Adam on the gradient of their sum of
+squares (reverse mode), CMA-ES on the same sum of squares, so "CMA-ES on the
+scalarised residual loss" is the ``cma`` entry.  Two problems: the 8 pitch and
+yaw gains free, then all 20 (the 12 others only act through the coupling).
+Every method starts from the hand-tuned gains of the core issue; each JIT
+compilation is done before its clock starts (printed separately).  "To
+target" means the hard check (hard logic, quantised sensors, step_info on the
+true state) meets every target of the batch; the check's rollouts are counted.
+A method that does not reach the target within the budget reports null.
+
+Cost is also given in forward-rollout equivalents: seconds divided by the
+measured time of one batched forward rollout of the training batch, times the
+batch size.  ``derivative_cost`` measures, at this batch size, one reverse
+pass (value and gradient of the summed loss) and one ``jacfwd`` of the
+residuals against one forward evaluation (medians of repeated calls).
 
 --json prints a list of two objects (8 and 20 free parameters):
-{"n_params", "grad_seconds_to_target", "baseline_seconds_to_target",
- "grad_rollouts", "baseline_rollouts", "baseline", "grad_final", "baseline_final"}
+{"n_params", "grad_seconds_to_target" (the best gradient method's: lm or adam),
+ "baseline_seconds_to_target" (CMA-ES's), "grad_rollouts", "baseline_rollouts", "baseline",
+ "grad_method", "grad_final", "baseline_final", "methods": {name: {...}}, "derivative_cost": {...}, ...}
 """
 
 import argparse
@@ -31,7 +40,8 @@ import numpy as np
 
 from jaxauv import io
 from jaxauv.jets import AXES
-from jaxauv.tune import (_loss_and_grad, _population_loss, cma_tune, problem_from_spec, tune, verify)
+from jaxauv.tune import (_lm_jacobian, _lm_residuals, _loss_and_grad, _population_loss, cma_tune, lm_tune,
+                         problem_from_spec, tune, verify)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCENARIO = os.path.join(HERE, "scenarios", "table10.toml")
@@ -57,44 +67,98 @@ def final_metrics(report):
     return out
 
 
-def run(axes, spec, hand, budget, check_every, popsize):
+def _median_seconds(fn, repeats=5):
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def derivative_cost(gmap, train, cfg, theta0):
+    """Median seconds of one forward evaluation, one reverse pass and one jacfwd, and their ratios."""
+    fwd = _median_seconds(lambda: _lm_residuals(theta0, gmap, train, cfg))
+    rev = _median_seconds(lambda: _loss_and_grad(theta0, gmap, train, cfg, None))
+    jac = _median_seconds(lambda: _lm_jacobian(theta0, gmap, train, cfg))
+    return {"forward_s": fwd, "reverse_s": rev, "jacfwd_s": jac, "reverse_over_forward": rev / fwd,
+            "jacfwd_over_forward": jac / fwd, "tangents": gmap.size, "members": train.size}
+
+
+def _summary(r, forward_s, members):
+    def reached(field):
+        return None if r.reached is None else r.reached[field]
+    secs = reached("seconds")
+    total = r.history[-1]["seconds"] if r.history else 0.0
+    return {"seconds_to_target": secs, "rollouts_to_target": reached("rollouts"),
+            "forward_equivalents_to_target": None if secs is None else secs / forward_s * members,
+            "iterations_to_target": reached("step"), "iterations": len(r.history), "seconds_total": total,
+            "rollouts_total": r.history[-1]["rollouts"] if r.history else 0,
+            "improved_on_start": r.improved, "final": final_metrics(r.report)}
+
+
+def run(axes, spec, hand, budget, check_every, popsize, methods):
     gmap, train, verify_batch = problem_from_spec(spec._replace(axes=tuple(axes)), hand)
     theta0 = gmap.theta0()
     cfg = spec.loss
-
-    t = time.perf_counter()
-    jax.block_until_ready(_loss_and_grad(theta0, gmap, train, cfg, None))
-    verify(gmap.gains(theta0), verify_batch)
-    compile_grad = time.perf_counter() - t
-    g = tune(gmap, train, cfg, steps=100000, learning_rate=spec.learning_rate, verify_batch=verify_batch,
-             check_every=check_every, stop_at_target=True, max_seconds=budget)
-
     lam = popsize or 4 + int(3 * np.log(gmap.size))
+    compile_s, results = {}, {}
+
     t = time.perf_counter()
-    jax.block_until_ready(_population_loss(jnp.tile(theta0, (lam, 1)), gmap, train, cfg))
-    compile_cma = time.perf_counter() - t
-    c = cma_tune(gmap, train, cfg, max_evaluations=10**9, sigma0=0.3, popsize=lam, verify_batch=verify_batch,
-                 check_every=max(1, check_every // 4), stop_at_target=True, max_seconds=budget)
+    verify(gmap.gains(theta0), verify_batch)
+    jax.block_until_ready(_lm_residuals(theta0, gmap, train, cfg))
+    compile_s["verify_and_forward"] = time.perf_counter() - t
+    if "lm" in methods:
+        t = time.perf_counter()
+        jax.block_until_ready(_lm_jacobian(theta0, gmap, train, cfg))
+        compile_s["lm"] = time.perf_counter() - t
+    if "adam" in methods:
+        t = time.perf_counter()
+        jax.block_until_ready(_loss_and_grad(theta0, gmap, train, cfg, None))
+        compile_s["adam"] = time.perf_counter() - t
+    if "cma" in methods:
+        t = time.perf_counter()
+        jax.block_until_ready(_population_loss(jnp.tile(theta0, (lam, 1)), gmap, train, cfg))
+        compile_s["cma"] = time.perf_counter() - t
+    cost = derivative_cost(gmap, train, cfg, theta0) if {"lm", "adam"} <= set(methods) else None
+    forward_s = cost["forward_s"] if cost else _median_seconds(lambda: _lm_residuals(theta0, gmap, train, cfg))
 
-    def reached(r, field):
-        return None if r.reached is None else r.reached[field]
+    if "lm" in methods:
+        results["lm"] = lm_tune(gmap, train, cfg, steps=1000, verify_batch=verify_batch, check_every=1,
+                                stop_at_target=True, max_seconds=budget)
+    if "adam" in methods:
+        results["adam"] = tune(gmap, train, cfg, steps=100000, learning_rate=spec.learning_rate,
+                               verify_batch=verify_batch, check_every=check_every, stop_at_target=True,
+                               max_seconds=budget)
+    if "cma" in methods:
+        results["cma"] = cma_tune(gmap, train, cfg, max_evaluations=10**9, sigma0=0.3, popsize=lam,
+                                  verify_batch=verify_batch, check_every=max(1, check_every // 4),
+                                  stop_at_target=True, max_seconds=budget)
+    summ = {k: _summary(v, forward_s, train.size) for k, v in results.items()}
 
+    def best(names):
+        got = [(summ[n]["seconds_to_target"], n) for n in names if n in summ
+               and summ[n]["seconds_to_target"] is not None]
+        return min(got)[1] if got else next((n for n in names if n in summ), None)
+
+    g, c = best(("lm", "adam")), "cma" if "cma" in summ else None
+    pick = lambda name, key: None if name is None else summ[name][key]  # noqa: E731
     return {
         "n_params": gmap.size,
-        "grad_seconds_to_target": reached(g, "seconds"),
-        "baseline_seconds_to_target": reached(c, "seconds"),
-        "grad_rollouts": reached(g, "rollouts"),
-        "baseline_rollouts": reached(c, "rollouts"),
-        "baseline": f"CMA-ES (cma {__import__('cma').__version__}), population {lam}, sigma0 0.3 in log-gains",
-        "grad_final": final_metrics(g.report),
-        "baseline_final": final_metrics(c.report),
-        "grad_steps": len(g.history), "baseline_generations": len(c.history),
-        "grad_seconds_total": g.history[-1]["seconds"] if g.history else 0.0,
-        "baseline_seconds_total": c.history[-1]["seconds"] if c.history else 0.0,
-        "grad_rollouts_total": g.history[-1]["rollouts"] if g.history else 0,
-        "baseline_rollouts_total": c.history[-1]["rollouts"] if c.history else 0,
-        "compile_seconds": {"grad": compile_grad, "baseline": compile_cma},
-        "budget_s": budget, "batch_members": train.size,
+        "grad_method": g,
+        "grad_seconds_to_target": pick(g, "seconds_to_target"),
+        "baseline_seconds_to_target": pick(c, "seconds_to_target"),
+        "grad_rollouts": pick(g, "rollouts_to_target"),
+        "baseline_rollouts": pick(c, "rollouts_to_target"),
+        "baseline": f"CMA-ES (cma {__import__('cma').__version__}), population {lam}, sigma0 0.3 in log-gains, "
+                    "on the sum of squares of the residuals",
+        "grad_final": pick(g, "final"),
+        "baseline_final": pick(c, "final"),
+        "grad_steps": pick(g, "iterations"), "baseline_generations": pick(c, "iterations"),
+        "grad_seconds_total": pick(g, "seconds_total"), "baseline_seconds_total": pick(c, "seconds_total"),
+        "grad_rollouts_total": pick(g, "rollouts_total"), "baseline_rollouts_total": pick(c, "rollouts_total"),
+        "compile_seconds": compile_s, "budget_s": budget, "batch_members": train.size,
+        "methods": summ, "derivative_cost": cost, "forward_seconds": forward_s,
     }
 
 
@@ -105,30 +169,39 @@ def main():
     ap.add_argument("--check-every", type=int, default=5, help="gradient steps between hard checks "
                     "(CMA checks every check_every/4 generations: a generation costs ~4 gradient steps)")
     ap.add_argument("--popsize", type=int, help="CMA-ES population (default 4 + 3 ln n)")
+    ap.add_argument("--methods", default="lm,adam,cma", help="comma-separated subset of lm, adam, cma")
     args = ap.parse_args()
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    bad = [m for m in methods if m not in ("lm", "adam", "cma")]
+    if bad or not methods:
+        ap.error(f"--methods: unknown {bad or methods}; choose from lm, adam, cma")
     # the nominal problem: the paper vehicle only (the file's robustness sets are tune_gains.py's),
     # noise seeds 0 and 1: 3 commands x 2 seeds = 6 members
     full = io.load_tuning(SCENARIO)
     spec = full._replace(plants=full.plants[:1], seeds=(0, 1))
     hand = io.load_gains(HAND)
-    out = [run(("pitch", "yaw"), spec, hand, args.budget_s, args.check_every, args.popsize),
-           run(AXES, spec, hand, args.budget_s, args.check_every, args.popsize)]
+    out = [run(("pitch", "yaw"), spec, hand, args.budget_s, args.check_every, args.popsize, methods),
+           run(AXES, spec, hand, args.budget_s, args.check_every, args.popsize, methods)]
     if args.json:
         print(json.dumps(out, allow_nan=False))
         return
+    f = lambda x, p=1: "not reached" if x is None else f"{x:.{p}f}"  # noqa: E731
     for r in out:
-        f = lambda x: "not reached" if x is None else f"{x:.1f}"  # noqa: E731
-        print(f"{r['n_params']} free gains, batch of {r['batch_members']} rollouts, budget {r['budget_s']:.0f} s:")
-        print(f"  gradient: to target {f(r['grad_seconds_to_target'])} s, {r['grad_rollouts']} rollouts "
-              f"({r['grad_steps']} steps; compile {r['compile_seconds']['grad']:.0f} s)")
-        print(f"  CMA-ES:   to target {f(r['baseline_seconds_to_target'])} s, {r['baseline_rollouts']} rollouts "
-              f"({r['baseline_generations']} generations; compile {r['compile_seconds']['baseline']:.0f} s)")
+        print(f"{r['n_params']} free gains, batch of {r['batch_members']} rollouts, budget {r['budget_s']:.0f} s, "
+              f"one forward evaluation of the batch {1e3 * r['forward_seconds']:.1f} ms:")
+        for name, m in r["methods"].items():
+            fin = m["final"]
+            print(f"  {name:4s}: to target {f(m['seconds_to_target'])} s "
+                  f"({f(m['forward_equivalents_to_target'], 0)} forward rollouts' worth; "
+                  f"{m['iterations_to_target']} iterations; compile {r['compile_seconds'].get(name, 0):.0f} s); "
+                  f"{fin['members_meeting']}/{fin['members']} members meet")
         if r["grad_seconds_to_target"] and r["baseline_seconds_to_target"]:
-            print(f"  speed-up {r['baseline_seconds_to_target'] / r['grad_seconds_to_target']:.1f}x wall, "
-                  f"{r['baseline_rollouts'] / r['grad_rollouts']:.1f}x rollouts")
-        for name in ("grad_final", "baseline_final"):
-            fin = r[name]
-            print(f"  {name}: {fin['members_meeting']}/{fin['members']} members meet the targets")
+            print(f"  best gradient ({r['grad_method']}) vs CMA-ES: "
+                  f"{r['baseline_seconds_to_target'] / r['grad_seconds_to_target']:.1f}x wall")
+        c = r["derivative_cost"]
+        if c:
+            print(f"  derivative cost: reverse/forward {c['reverse_over_forward']:.1f}, "
+                  f"jacfwd({c['tangents']})/forward {c['jacfwd_over_forward']:.1f}")
 
 
 if __name__ == "__main__":

@@ -119,8 +119,9 @@ def test_simulate_writes_csv_metrics_and_figures(tmp_path, capsys):
     assert np.all((data[:, 13:20] >= 0) & (data[:, 13:20] <= 0.03 + 1e-9))  # L/s
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["surge"] is None  # no step on surge
-    assert set(metrics["pitch"]) == {"rise_time_s", "settling_time_s", "overshoot_pct", "peak", "peak_time_s",
-                                     "steady_state_error"}
+    assert set(metrics["pitch"]) == {"rise_time_s", "settling_time_s", "settling_band_pct", "overshoot_pct", "peak",
+                                     "peak_time_s", "steady_state_error"}
+    assert metrics["pitch"]["settling_band_pct"] == 2.0 and len(metrics["pump_activity_pct"]) == 7
     for name in ("states.png", "flows.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -13,10 +13,12 @@ import jaxauv
 from jaxauv import io
 from jaxauv.metrics import step_info
 from jaxauv.simulate import make_scenario, simulate
-from jaxauv.tune import (NTS_MAX, GainMap, LossConfig, Targets, aggregate, batch_loss, for_gradients,
-                         load_checkpoint, make_batch, optimise, verify)
+from jaxauv.tune import (NTS_MAX, GainMap, LossConfig, Targets, _lm_jacobian, _lm_residuals, aggregate,
+                         batch_loss, case_loss, case_residuals, for_gradients, load_checkpoint, make_batch,
+                         optimise, reference_response, verify)
 
 PITCH5 = (0.0, 0.0, 0.0, math.radians(5.0), 0.0)
+HAND = str(__import__("pathlib").Path(__file__).resolve().parents[1] / "experiments" / "gains" / "hand_tuned.json")
 
 
 def _problem(dtype, duration=3.0, sensors=None):
@@ -59,6 +61,20 @@ def test_loss_gradient_matches_central_differences_for_gains_and_coefficients(x6
     # the check is not vacuous: the pitch gains and both coefficients move the loss
     assert np.linalg.norm(fd_theta[:4]) > 1e-3 and np.all(np.abs(np.asarray(g_c)) > 1e-4)
 
+    # the forward-mode Jacobian LM uses, on the same problem: its residuals are the loss's
+    # (sum of squares), 2 J^T r is the reverse-mode gradient just checked, and J v matches a
+    # central difference of the residual vector along a random direction v
+    batch = make_batch([("pitch", scen, targets)], [("paper", vehicle)], [0])
+    r, J = _lm_jacobian(theta, gmap, batch, cfg)
+    r, J = np.asarray(r), np.asarray(J)
+    assert float(np.sum(r ** 2)) == pytest.approx(float(f(theta, c0)), rel=1e-10)
+    np.testing.assert_allclose(2 * J.T @ r, np.asarray(g_theta), rtol=1e-8, atol=1e-12)
+    v = jnp.asarray(np.random.default_rng(0).normal(size=theta.size))
+    h = 1e-5
+    fd_r = (np.asarray(_lm_residuals(theta + h * v, gmap, batch, cfg))
+            - np.asarray(_lm_residuals(theta - h * v, gmap, batch, cfg))) / (2 * h)
+    assert np.linalg.norm(J @ np.asarray(v) - fd_r) / np.linalg.norm(fd_r) < 1e-4
+
 
 def test_gain_map_round_trip_and_filter_range():
     base = io.recommended_gains()
@@ -82,6 +98,79 @@ def test_aggregates():
     assert float(aggregate(x, LossConfig(aggregate="mean"))) == 4.5
     assert float(aggregate(x, LossConfig(aggregate="max"))) == 9.0
     assert float(aggregate(x, LossConfig(aggregate="cvar", cvar_alpha=0.2))) == 8.5  # mean of the worst 2
+
+
+def test_reference_response_has_the_overshoot_and_settling_it_is_built_from():
+    t = jnp.arange(0.0, 40.0, 1e-3)
+    for os_, ts, band in ((5.0, 6.0, 2.0), (10.0, 7.0, 5.0), (1.0, 20.0, 2.0)):
+        y = reference_response(t, os_, ts, band)
+        s = step_info(t, y, 0.0, 1.0, settling_threshold=band / 100)
+        assert float(s.overshoot) == pytest.approx(os_, abs=2e-3)
+        # the band is reached by the decay envelope at ts: the response itself is inside it no later
+        assert 0.5 * ts <= float(s.settling_time) <= ts + 1e-3
+
+
+def test_residual_blocks_against_their_definitions():
+    vehicle = jaxauv.paper_vehicle()
+    scen = make_scenario(PITCH5, duration=4.0, pipe_diameter=0.8)
+    traj = simulate(vehicle, io.load_gains(HAND), scen)
+    targets = Targets.from_dict({"pitch": {"overshoot_pct": 5.0, "settling_time_s": 3.0}})
+    cfg = LossConfig(pump_weight=2.0, effort_weight=0.5, hold_weight=0.3, tracking_weight=1.5,
+                     envelope_weight=7.0)
+    qmax = float(vehicle.pumps.max_flow)
+    r, _ = case_residuals(traj, targets, cfg, qmax)
+    r = np.asarray(r, np.float64)
+    n = traj.t.shape[0]
+    assert r.shape == (15 + 5 * n + 10 * n + 5 * n + 7 * (n - 1) + 1,)
+    assert float(case_loss(traj, targets, cfg, qmax)[0]) == pytest.approx(float(np.sum(r ** 2)), rel=1e-5)
+    first = r[15:15 + 5 * n].reshape(n, 5)
+    t = np.asarray(traj.t, np.float64)
+    # hold block of an axis not stepped: sqrt(w / n) error / scale (heave: 5 mm)
+    z_err = np.asarray(traj.eta[:, 2] - traj.setpoint[:, 2], np.float64)
+    np.testing.assert_allclose(first[:, 2], np.sqrt(0.3 / n) * z_err / 0.005, rtol=1e-4, atol=1e-7)
+    # tracking block of the stepped axis: response / step minus the reference from 0.85 x the targets
+    z = np.asarray(traj.eta[:, 4], np.float64) / math.radians(5.0)
+    ref = np.asarray(reference_response(jnp.asarray(t), 0.85 * 5.0, 0.85 * 3.0, 0.85 * 2.0))
+    np.testing.assert_allclose(first[:, 3], np.sqrt(1.5 / n) * (z - ref), atol=2e-6)
+    # overshoot envelope: the hand-tuned gains overshoot 9 %, above 0.85 x 5 %
+    env_os = r[15 + 5 * n:15 + 15 * n].reshape(n, 10)[:, 3]
+    np.testing.assert_allclose(env_os, np.sqrt(7.0 / n) * np.maximum(z - 1.0425, 0.0), atol=2e-6)
+    assert np.max(env_os) > 0
+    # pump block: the flow change per period while holding (after the 3 s settle target)
+    pumps = r[15 + 20 * n:15 + 20 * n + 7 * (n - 1)].reshape(n - 1, 7)
+    hold = t[1:] >= 3.0 - 1e-9
+    dq = np.diff(np.asarray(traj.pump_flows, np.float64), axis=0) / qmax
+    np.testing.assert_allclose(pumps, np.where(hold[:, None], dq, 0.0) * np.sqrt(2.0 / (7 * hold.sum())),
+                               rtol=1e-4, atol=1e-7)
+    assert np.any(pumps != 0)
+
+
+def test_verify_measures_settling_in_each_members_band_and_pump_activity():
+    from jaxauv.evaluate import pump_activity_pct, run_metrics
+
+    vehicle = jaxauv.paper_vehicle()
+    gains = io.load_gains(HAND)
+    hard = make_scenario(PITCH5, duration=8.0, pipe_diameter=0.8)
+    t2 = Targets.from_dict({"pitch": {"settling_time_s": 7.0}})
+    t5 = Targets.from_dict({"pitch": {"settling_time_s": 7.0, "settling_band_pct": 5.0}})
+    rep = verify(gains, make_batch([("2", hard, t2), ("5", hard, t5)], [("paper", vehicle)], [0]))
+    traj = simulate(vehicle, gains, hard)
+    for i, band in enumerate((0.02, 0.05)):
+        s = step_info(traj.t, traj.eta[:, 4], 0.0, math.radians(5.0), settling_threshold=band)
+        np.testing.assert_allclose(rep.settling_time_s[i, 3], float(s.settling_time), rtol=1e-5)
+        assert rep.settling_band_pct[i, 3] == 100 * band
+    # the hand-tuned pitch does not settle in 2 % within 8 s, but does in 5 %: one misses, one meets
+    assert np.isnan(rep.settling_time_s[0, 3]) and list(rep.meets) == [False, True]
+    assert rep.excess() == pytest.approx(1.0)  # never settled counts as settling at twice its target
+    m = run_metrics(traj, band_pct=5.0, max_flow=float(vehicle.pumps.max_flow))
+    assert m["pitch"]["settling_band_pct"] == 5.0
+    assert m["pitch"]["settling_time_s"] == pytest.approx(float(rep.settling_time_s[1, 3]), rel=1e-5)
+    q = np.asarray(traj.pump_flows, np.float64)
+    last = np.asarray(traj.t)[1:] >= float(traj.t[-1]) - 20.0 + 1e-9  # the whole 8 s run
+    expect = 100 * np.sqrt(np.mean((np.diff(q, axis=0)[last] / float(vehicle.pumps.max_flow)) ** 2, axis=0))
+    np.testing.assert_allclose(m["pump_activity_pct"], expect, rtol=1e-9)
+    np.testing.assert_allclose(rep.pump_activity_pct[0], expect, rtol=1e-4)
+    assert pump_activity_pct(traj, 1.0, window_s=0.25)[0] >= 0 and max(expect) > 0.1
 
 
 def _toy(theta):
@@ -163,7 +252,6 @@ check_every = 2
 # in the 2 % band within the run; the recommended ones meet these targets (1.2 %, 4.8 s)
 TUNE8_TOML = (TUNE_TOML.replace("duration_s = 2.0", "duration_s = 8.0")
               .replace("settling_time_s = 1.0", "settling_time_s = 6.0"))
-HAND = str(__import__("pathlib").Path(__file__).resolve().parents[1] / "experiments" / "gains" / "hand_tuned.json")
 
 
 def test_cli_tune_writes_gains_figures_and_report(tmp_path, capsys):

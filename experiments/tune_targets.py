@@ -1,0 +1,154 @@
+"""Every tuning target of the gradient-tuning issue, measured on the hard logic for one gains file.
+
+    python experiments/tune_targets.py [--gains FILE] [--json] [--seeds 10] [--first-seed 10]
+
+Perfect sensing (2 % band, the paper's simulation condition): the Table X
+commands (5 deg pitch, 5 deg yaw, both) on the paper vehicle, the two Table IV
+sets against the -0.05 m/s flow in the 0.8 m pipe (every axis settled within
+20 s, no wall contact), and the same commands on every other Table II set
+against 2x the settle times and 15 % overshoot.  Sensors on (5 % band, the 2 %
+figure beside it): the same, median over ``--seeds`` noise seeds from
+``--first-seed`` (default 10-19, which no tuning file uses), plus the pump
+activity over the last 20 s of the Table IV sets (target <= 3 % of full flow
+per pump).  Each figure is printed beside its target with met / missed, and
+the settle times beside the bang-bang minimum (jaxauv.evaluate.bang_bang_time).
+"""
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxauv import io
+from jaxauv.evaluate import bang_bang_time
+from jaxauv.jets import AXES
+from jaxauv.tune import make_batch, verify
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+SCEN = os.path.join(HERE, "scenarios")
+PUMP_TARGET_PCT = 3.0
+
+
+def _with_band(targets, band_pct):
+    return dataclasses.replace(targets, settling_band_pct=jnp.full_like(targets.settling_band_pct, band_pct))
+
+
+def _cases(spec, sensors: bool, band_pct: float):
+    out = []
+    for name, scen, targ in spec.cases:
+        s = scen if sensors else dataclasses.replace(scen, sensors=None)
+        out.append((name, s, _with_band(targ, band_pct)))
+    return out
+
+
+def _rows(rep, plant_filter=None):
+    """Per (case, plant, axis): figures over the members (seeds), with the target."""
+    groups = {}
+    t = rep.targets
+    for i, (case, plant, seed) in enumerate(rep.labels):
+        if plant_filter is not None and plant not in plant_filter:
+            continue
+        for k, axis in enumerate(AXES):
+            if not np.isfinite(rep.overshoot_pct[i, k]):
+                continue
+            g = groups.setdefault((case, plant, axis), {"os": [], "ts": [], "meets": [], "pump": [],
+                                                        "os_t": float(t.overshoot_pct[i, k]),
+                                                        "ts_t": float(t.settling_time_s[i, k]),
+                                                        "band": float(rep.settling_band_pct[i, k])})
+            g["os"].append(float(rep.overshoot_pct[i, k]))
+            ts = rep.settling_time_s[i, k]
+            g["ts"].append(float(ts) if np.isfinite(ts) else math.inf)
+            g["meets"].append(bool(rep.meets[i]))
+            g["pump"].append(float(np.max(rep.pump_activity_pct[i])))
+    out = []
+    for (case, plant, axis), g in groups.items():
+        fin = lambda x: None if not math.isfinite(x) else x  # noqa: E731
+        os_m, ts_m = float(np.median(g["os"])), float(np.median(g["ts"]))
+        ok_os = not math.isfinite(g["os_t"]) or os_m <= g["os_t"]
+        ok_ts = not math.isfinite(g["ts_t"]) or ts_m <= g["ts_t"]
+        out.append({"case": case, "plant": plant, "axis": axis, "members": len(g["os"]),
+                    "overshoot_pct_median": os_m, "overshoot_pct_worst": float(np.max(g["os"])),
+                    "overshoot_target_pct": fin(g["os_t"]),
+                    "settling_time_s_median": fin(ts_m), "settling_time_s_worst": fin(float(np.max(g["ts"]))),
+                    "settling_target_s": fin(g["ts_t"]), "settling_band_pct": g["band"],
+                    "members_meeting": int(np.sum(g["meets"])),
+                    "max_pump_activity_pct_median": float(np.median(g["pump"])),
+                    "met": bool(ok_os and ok_ts)})
+    return out
+
+
+def measure(gains, seeds):
+    t10 = io.load_tuning(os.path.join(SCEN, "table10.toml"))
+    t4 = io.load_tuning(os.path.join(SCEN, "table4_perfect.toml"))
+    t4s = io.load_tuning(os.path.join(SCEN, "table4_robust.toml"))
+    relax = lambda spec: (lambda targ, p: targ if p == 0 else  # noqa: E731
+                          targ.relaxed(spec.robust_settle_factor, spec.robust_overshoot_pct))
+    doc = {}
+    # perfect sensing, 2 % band, every Table II set (the others against the relaxed targets)
+    for key, spec in (("table10", t10), ("table4", t4)):
+        rep = verify(gains, make_batch(_cases(spec, False, 2.0), spec.plants, [0], relaxed=relax(spec)))
+        doc[f"perfect/{key}"] = _rows(rep)
+        doc[f"perfect/{key}/members_meeting"] = [int(np.sum(rep.meets)), len(rep.meets)]
+        doc[f"perfect/{key}/wall_contact"] = bool(np.any(rep.wall_contact))
+    # sensors on, the nominal vehicle, unseen seeds: 5 % band, and the 2 % figures beside
+    for key, spec in (("table10", t10), ("table4", t4s)):
+        for band in (5.0, 2.0):
+            rep = verify(gains, make_batch(_cases(spec, True, band), spec.plants[:1], seeds))
+            doc[f"sensors/{key}/band{band:g}"] = _rows(rep)
+            if key == "table4" and band == 5.0:
+                pump = np.asarray(rep.pump_activity_pct)  # (members, 7)
+                doc["pump_activity_pct"] = {"per_pump_median": np.median(pump, axis=0).tolist(),
+                                            "worst_pump_median": float(np.max(np.median(pump, axis=0))),
+                                            "worst": float(np.max(pump)), "target": PUMP_TARGET_PCT,
+                                            "met": bool(np.max(np.median(pump, axis=0)) <= PUMP_TARGET_PCT)}
+                doc["sensors/table4/wall_contact"] = bool(np.any(rep.wall_contact))
+    veh = t10.vehicle
+    doc["bang_bang_time_s"] = {"pitch 5 deg": bang_bang_time(veh, "pitch", math.radians(5.0)),
+                               "yaw 5 deg": bang_bang_time(veh, "yaw", math.radians(5.0)),
+                               "sway 0.1 m": bang_bang_time(veh, "sway", 0.1),
+                               "heave 0.1 m": bang_bang_time(veh, "heave", 0.1),
+                               "pitch 10 deg": bang_bang_time(veh, "pitch", math.radians(10.0))}
+    doc["seeds"] = list(seeds)
+    return doc
+
+
+def _print(doc):
+    f = lambda x, p=2: "never" if x is None else f"{x:.{p}f}"  # noqa: E731
+    for key, rows in doc.items():
+        if not isinstance(rows, list) or not rows or not isinstance(rows[0], dict):
+            continue
+        print(f"\n{key} (median over {rows[0]['members']} member(s); target in brackets):")
+        for r in rows:
+            os_t = "" if r["overshoot_target_pct"] is None else f"<= {r['overshoot_target_pct']:g}"
+            ts_t = "" if r["settling_target_s"] is None else f"<= {r['settling_target_s']:g}"
+            print(f"  {r['case']:18s} {r['plant']:12s} {r['axis']:5s} OS {f(r['overshoot_pct_median'])} % "
+                  f"[{os_t}]  settle ({r['settling_band_pct']:g} % band) {f(r['settling_time_s_median'])} s "
+                  f"[{ts_t}] worst {f(r['settling_time_s_worst'])} s  {'met' if r['met'] else 'MISSED'}")
+    p = doc["pump_activity_pct"]
+    print(f"\npump activity, Table IV sensors on, last 20 s, median over seeds per pump: "
+          f"{', '.join(f'{x:.1f}' for x in p['per_pump_median'])} % (target <= {p['target']:g}): "
+          f"{'met' if p['met'] else 'MISSED'}")
+    print("bang-bang minimum times: " + ", ".join(f"{k} {v:.2f} s" for k, v in doc["bang_bang_time_s"].items()))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--gains", default="recommended", help="gains JSON or 'recommended'")
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--first-seed", type=int, default=10)
+    args = ap.parse_args()
+    gains = io.recommended_gains() if args.gains == "recommended" else io.load_gains(args.gains)
+    doc = measure(gains, range(args.first_seed, args.first_seed + args.seeds))
+    if args.json:
+        print(json.dumps(doc, allow_nan=False))
+    else:
+        _print(doc)
+
+
+if __name__ == "__main__":
+    main()
