@@ -1,20 +1,23 @@
 """Paper Table X in simulation: 5 deg pitch, 5 deg yaw and both, paper gains vs tuned gains.
 
-    python experiments/tune_gains.py [--json] [--tuned FILE] [--steps N] [--out FILE] [--seeds 10] [--first-seed 0]
+    python experiments/tune_gains.py [--json] [--tuned FILE] [--method lm|adam|cma] [--steps N] [--out FILE]
+                                     [--seeds 10] [--first-seed 0] [--two-stage]
 
-Tunes the pitch and yaw gains (8 free) by gradients through the closed loop, in
-the two stages the shipped gains came from (the paper vehicle with seeds 0-2 and
-no hold term, then the whole batch of the file),
-on ``experiments/scenarios/table10.toml`` (sensors on, the five Table II
-sets, the file's noise seeds),
-starting from the hand-tuned gains of the core issue, unless ``--tuned``
-gives a gains file to evaluate instead.  Every figure printed is measured on
-the hard switching logic with the quantised sensor chain, on the true state:
-the first evaluation seed in the table, and the median and worst over
-``--seeds`` seeds (``--first-seed`` on, default 0..n-1; the tuner saw the file's seeds) below it, then
-the same gains on the other Table II sets against the relaxed targets.  The paper's
-REF column and refs [22], [23] are quoted from its Table X.  The bang-bang
-time is the model's own lower bound (jaxauv.evaluate.bang_bang_time).
+Tunes the pitch and yaw gains (8 free) through the closed loop on
+``experiments/scenarios/table10.toml`` (sensors on, 5 % band, the five Table
+II sets, the file's noise seeds), by default with Levenberg-Marquardt on the
+whole batch in one run, from the hand-tuned gains of the core issue, unless
+``--tuned`` gives a gains file to evaluate instead.  ``--two-stage`` runs the
+recipe the earlier shipped gains came from instead (Adam, the paper vehicle
+with seeds 0-2 and no hold term, then the whole batch).  Every figure printed
+is measured on the hard switching logic with the quantised sensor chain, on
+the true state: the first evaluation seed in the table, and the median and
+worst over ``--seeds`` seeds (``--first-seed`` on, default 0..n-1; the tuner
+saw the file's seeds) below it, then the same gains on the other Table II sets
+against the relaxed targets.  Settling times are in each target's band (the
+file's 5 %).  The paper's REF column and refs [22], [23] are quoted from its
+Table X.  The bang-bang time is the model's own lower bound
+(jaxauv.evaluate.bang_bang_time).
 """
 
 import argparse
@@ -28,7 +31,7 @@ import numpy as np
 
 from jaxauv import io
 from jaxauv.evaluate import bang_bang_time
-from jaxauv.tune import make_batch, problem_from_spec, tune, verify
+from jaxauv.tune import cma_tune, lm_tune, make_batch, problem_from_spec, tune, verify
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCENARIO = os.path.join(HERE, "scenarios", "table10.toml")
@@ -78,7 +81,9 @@ def main():
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--tuned", help="evaluate this gains file instead of tuning")
     ap.add_argument("--steps", type=int, help="optimiser steps of stage 1 (default: the file's)")
-    ap.add_argument("--steps2", type=int, default=120, help="optimiser steps of stage 2 (all Table II sets)")
+    ap.add_argument("--steps2", type=int, default=120, help="--two-stage: Adam steps of stage 2 (all Table II sets)")
+    ap.add_argument("--method", choices=("lm", "adam", "cma"), default="lm", help="search of the one-stage tune")
+    ap.add_argument("--two-stage", action="store_true", help="the earlier two-stage Adam recipe")
     ap.add_argument("--out", help="write the tuned gains here")
     ap.add_argument("--seeds", type=int, default=10, help="number of evaluation seeds")
     ap.add_argument("--first-seed", type=int, default=0,
@@ -88,12 +93,31 @@ def main():
     spec = io.load_tuning(SCENARIO)
     hand, paper = io.load_gains(HAND), io.paper_gains()
     tuning = None
+    t0 = time.perf_counter()
     if args.tuned:
         tuned = io.load_gains(args.tuned)
+    elif not args.two_stage:
+        gmap, train, verify_batch = problem_from_spec(spec, hand)
+        steps = args.steps or (20 if args.method == "lm" else spec.steps)
+        if args.method == "lm":
+            res = lm_tune(gmap, train, spec.loss, steps=steps, verify_batch=verify_batch, check_every=1)
+        elif args.method == "cma":
+            lam = 4 + int(3 * math.log(gmap.size))
+            res = cma_tune(gmap, train, spec.loss, max_evaluations=steps * lam, sigma0=0.3, popsize=lam,
+                           verify_batch=verify_batch)
+        else:
+            res = tune(gmap, train, spec.loss, steps=steps, learning_rate=spec.learning_rate,
+                       clip_norm=spec.clip_norm, verify_batch=verify_batch, check_every=spec.check_every)
+        tuned = res.gains
+        tuning = {"wall_s": time.perf_counter() - t0, "method": args.method, "steps": [len(res.history)],
+                  "reached": None if res.reached is None else {k: v for k, v in res.reached.items() if k != "theta"},
+                  "improved": res.improved, "start_members_meeting": int(np.sum(res.start_report.meets)),
+                  "stage2_members_meeting": int(np.sum(res.report.meets)), "stage2_members": len(res.report.meets)}
+        if args.out:
+            io.save_gains(tuned, args.out)
     else:
-        # the two stages the shipped gains came from (docs/model.md section 13): the paper vehicle
-        # with seeds 0-2 and no hold term, then the file's whole batch (all Table II sets)
-        t0 = time.perf_counter()
+        # the two stages the earlier shipped gains came from (docs/model.md section 13): the paper
+        # vehicle with seeds 0-2 and no hold term, then the file's whole batch (all Table II sets)
         stage1 = spec._replace(plants=spec.plants[:1], seeds=(0, 1, 2),
                                loss=dataclasses.replace(spec.loss, hold_weight=0.0))
         gmap, train, verify_batch = problem_from_spec(stage1, hand)
@@ -158,8 +182,9 @@ def main():
                      for a, e in entry.items() if a != "seeds_meeting_targets"]
             print(f"  {pname:12s} {case:18s} {'; '.join(parts)}  [{entry['seeds_meeting_targets']}/{args.seeds} meet]")
     if tuning:
-        print(f"\ntuning: {tuning['steps']} steps (two stages) in {tuning['wall_s']:.0f} s incl. compile; stage 2 "
-              f"met {tuning['stage2_members_meeting']}/{tuning['stage2_members']} members of its batch")
+        print(f"\ntuning ({tuning.get('method', 'adam, two stages')}): {tuning['steps']} steps in "
+              f"{tuning['wall_s']:.0f} s incl. compile; the result met {tuning['stage2_members_meeting']}/"
+              f"{tuning['stage2_members']} members of its batch")
 
 
 if __name__ == "__main__":

@@ -380,3 +380,12 @@ def test_bang_bang_time_from_the_plant_vector_field(x64):
         assert bang_bang_time(vehicle, axis, step) == pytest.approx(expected, rel=1e-9)
     # time grows as the square root of the step
     assert bang_bang_time(vehicle, "sway", 0.4) == pytest.approx(2 * bang_bang_time(vehicle, "sway", 0.1), rel=1e-12)
+
+
+@pytest.mark.parametrize("band", ["0", "100", "nan"])
+def test_cli_evaluate_bad_band_exits_2(band, capsys):
+    from jaxauv.cli import main
+
+    assert main(["evaluate", "--band-pct", band]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("jaxauv: error: --band-pct") and err.count("\n") == 1
