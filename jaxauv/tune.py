@@ -807,7 +807,8 @@ def lm_tune(gmap: GainMap, train: Batch, cfg: LossConfig, *, steps: int, verify_
             progress(step - 1, cost, None, float("nan"))
         return bool(stop_at_target and state["reached"] is not None)
 
-    out = levenberg_marquardt(rj, res, x0, max_iterations=steps, options=options or LMOptions(),
+    # stop once an accepted step gains less than 0.1 %: past that LM only polishes the smooth surrogate
+    out = levenberg_marquardt(rj, res, x0, max_iterations=steps, options=options or LMOptions(ftol=1e-3),
                               callback=callback, max_seconds=max_seconds)
     for h in history:
         h["stopped"] = None
