@@ -341,7 +341,7 @@ def build_parser():
     s.add_argument("--steps", type=int, help="optimiser steps (default: [tuning] steps): accepted steps for lm, "
                    "generations for cma")
     s.add_argument("--method", choices=("lm", "adam", "cma"),
-                   help="search: lm (Levenberg-Marquardt, the fastest measured), adam or cma "
+                   help="search: lm (Levenberg-Marquardt on forward-mode Jacobians), adam or cma (CMA-ES) "
                         "(default: [tuning] method, else lm)")
     s.add_argument("--checkpoint", help="checkpoint file (.npz), written every 10 steps")
     s.add_argument("--resume", action="store_true", help="continue from --checkpoint if it exists")

@@ -271,7 +271,7 @@ def test_cli_tune_writes_gains_figures_and_report(tmp_path, capsys):
     import json
 
     report = json.loads((plots / "tuning.json").read_text())
-    assert report["method"] == "lm"  # the default: the fastest measured
+    assert report["method"] == "lm"  # the default
     assert report["free_gains"] == ["pitch.P", "pitch.I", "pitch.D", "pitch.N"]
     after, before = report["after"][0], report["before"][0]
     assert after["axis"] == "pitch" and after["plant"] == "paper"  # named as the file names the set
