@@ -13,10 +13,12 @@ import jaxauv
 from jaxauv import io
 from jaxauv.metrics import step_info
 from jaxauv.simulate import make_scenario, simulate
-from jaxauv.tune import (NTS_MAX, GainMap, LossConfig, Targets, aggregate, batch_loss, for_gradients,
-                         load_checkpoint, make_batch, optimise, verify)
+from jaxauv.tune import (NTS_MAX, GainMap, LossConfig, Targets, _lm_jacobian, _lm_residuals, aggregate,
+                         batch_loss, case_loss, case_residuals, for_gradients, load_checkpoint, make_batch,
+                         optimise, reference_response, verify)
 
 PITCH5 = (0.0, 0.0, 0.0, math.radians(5.0), 0.0)
+HAND = str(__import__("pathlib").Path(__file__).resolve().parents[1] / "experiments" / "gains" / "hand_tuned.json")
 
 
 def _problem(dtype, duration=3.0, sensors=None):
@@ -59,6 +61,20 @@ def test_loss_gradient_matches_central_differences_for_gains_and_coefficients(x6
     # the check is not vacuous: the pitch gains and both coefficients move the loss
     assert np.linalg.norm(fd_theta[:4]) > 1e-3 and np.all(np.abs(np.asarray(g_c)) > 1e-4)
 
+    # the forward-mode Jacobian LM uses, on the same problem: its residuals are the loss's
+    # (sum of squares), 2 J^T r is the reverse-mode gradient just checked, and J v matches a
+    # central difference of the residual vector along a random direction v
+    batch = make_batch([("pitch", scen, targets)], [("paper", vehicle)], [0])
+    r, J = _lm_jacobian(theta, gmap, batch, cfg)
+    r, J = np.asarray(r), np.asarray(J)
+    assert float(np.sum(r ** 2)) == pytest.approx(float(f(theta, c0)), rel=1e-10)
+    np.testing.assert_allclose(2 * J.T @ r, np.asarray(g_theta), rtol=1e-8, atol=1e-12)
+    v = jnp.asarray(np.random.default_rng(0).normal(size=theta.size))
+    h = 1e-5
+    fd_r = (np.asarray(_lm_residuals(theta + h * v, gmap, batch, cfg))
+            - np.asarray(_lm_residuals(theta - h * v, gmap, batch, cfg))) / (2 * h)
+    assert np.linalg.norm(J @ np.asarray(v) - fd_r) / np.linalg.norm(fd_r) < 1e-4
+
 
 def test_gain_map_round_trip_and_filter_range():
     base = io.recommended_gains()
@@ -82,6 +98,79 @@ def test_aggregates():
     assert float(aggregate(x, LossConfig(aggregate="mean"))) == 4.5
     assert float(aggregate(x, LossConfig(aggregate="max"))) == 9.0
     assert float(aggregate(x, LossConfig(aggregate="cvar", cvar_alpha=0.2))) == 8.5  # mean of the worst 2
+
+
+def test_reference_response_has_the_overshoot_and_settling_it_is_built_from():
+    t = jnp.arange(0.0, 40.0, 1e-3)
+    for os_, ts, band in ((5.0, 6.0, 2.0), (10.0, 7.0, 5.0), (1.0, 20.0, 2.0)):
+        y = reference_response(t, os_, ts, band)
+        s = step_info(t, y, 0.0, 1.0, settling_threshold=band / 100)
+        assert float(s.overshoot) == pytest.approx(os_, abs=2e-3)
+        # the band is reached by the decay envelope at ts: the response itself is inside it no later
+        assert 0.5 * ts <= float(s.settling_time) <= ts + 1e-3
+
+
+def test_residual_blocks_against_their_definitions():
+    vehicle = jaxauv.paper_vehicle()
+    scen = make_scenario(PITCH5, duration=4.0, pipe_diameter=0.8)
+    traj = simulate(vehicle, io.load_gains(HAND), scen)
+    targets = Targets.from_dict({"pitch": {"overshoot_pct": 5.0, "settling_time_s": 3.0}})
+    cfg = LossConfig(pump_weight=2.0, effort_weight=0.5, hold_weight=0.3, tracking_weight=1.5,
+                     envelope_weight=7.0)
+    qmax = float(vehicle.pumps.max_flow)
+    r, _ = case_residuals(traj, targets, cfg, qmax)
+    r = np.asarray(r, np.float64)
+    n = traj.t.shape[0]
+    assert r.shape == (15 + 5 * n + 10 * n + 5 * n + 7 * (n - 1) + 1,)
+    assert float(case_loss(traj, targets, cfg, qmax)[0]) == pytest.approx(float(np.sum(r ** 2)), rel=1e-5)
+    first = r[15:15 + 5 * n].reshape(n, 5)
+    t = np.asarray(traj.t, np.float64)
+    # hold block of an axis not stepped: sqrt(w / n) error / scale (heave: 5 mm)
+    z_err = np.asarray(traj.eta[:, 2] - traj.setpoint[:, 2], np.float64)
+    np.testing.assert_allclose(first[:, 2], np.sqrt(0.3 / n) * z_err / 0.005, rtol=1e-4, atol=1e-7)
+    # tracking block of the stepped axis: response / step minus the reference from 0.85 x the targets
+    z = np.asarray(traj.eta[:, 4], np.float64) / math.radians(5.0)
+    ref = np.asarray(reference_response(jnp.asarray(t), 0.85 * 5.0, 0.85 * 3.0, 0.85 * 2.0))
+    np.testing.assert_allclose(first[:, 3], np.sqrt(1.5 / n) * (z - ref), atol=2e-6)
+    # overshoot envelope: the hand-tuned gains overshoot 9 %, above 0.85 x 5 %
+    env_os = r[15 + 5 * n:15 + 15 * n].reshape(n, 10)[:, 3]
+    np.testing.assert_allclose(env_os, np.sqrt(7.0 / n) * np.maximum(z - 1.0425, 0.0), atol=2e-6)
+    assert np.max(env_os) > 0
+    # pump block: the flow change per period while holding (after the 3 s settle target)
+    pumps = r[15 + 20 * n:15 + 20 * n + 7 * (n - 1)].reshape(n - 1, 7)
+    hold = t[1:] >= 3.0 - 1e-9
+    dq = np.diff(np.asarray(traj.pump_flows, np.float64), axis=0) / qmax
+    np.testing.assert_allclose(pumps, np.where(hold[:, None], dq, 0.0) * np.sqrt(2.0 / (7 * hold.sum())),
+                               rtol=1e-4, atol=1e-7)
+    assert np.any(pumps != 0)
+
+
+def test_verify_measures_settling_in_each_members_band_and_pump_activity():
+    from jaxauv.evaluate import pump_activity_pct, run_metrics
+
+    vehicle = jaxauv.paper_vehicle()
+    gains = io.load_gains(HAND)
+    hard = make_scenario(PITCH5, duration=8.0, pipe_diameter=0.8)
+    t2 = Targets.from_dict({"pitch": {"settling_time_s": 7.0}})
+    t5 = Targets.from_dict({"pitch": {"settling_time_s": 7.0, "settling_band_pct": 5.0}})
+    rep = verify(gains, make_batch([("2", hard, t2), ("5", hard, t5)], [("paper", vehicle)], [0]))
+    traj = simulate(vehicle, gains, hard)
+    for i, band in enumerate((0.02, 0.05)):
+        s = step_info(traj.t, traj.eta[:, 4], 0.0, math.radians(5.0), settling_threshold=band)
+        np.testing.assert_allclose(rep.settling_time_s[i, 3], float(s.settling_time), rtol=1e-5)
+        assert rep.settling_band_pct[i, 3] == 100 * band
+    # the hand-tuned pitch does not settle in 2 % within 8 s, but does in 5 %: one misses, one meets
+    assert np.isnan(rep.settling_time_s[0, 3]) and list(rep.meets) == [False, True]
+    assert rep.excess() == pytest.approx(1.0)  # never settled counts as settling at twice its target
+    m = run_metrics(traj, band_pct=5.0, max_flow=float(vehicle.pumps.max_flow))
+    assert m["pitch"]["settling_band_pct"] == 5.0
+    assert m["pitch"]["settling_time_s"] == pytest.approx(float(rep.settling_time_s[1, 3]), rel=1e-5)
+    q = np.asarray(traj.pump_flows, np.float64)
+    last = np.asarray(traj.t)[1:] >= float(traj.t[-1]) - 20.0 + 1e-9  # the whole 8 s run
+    expect = 100 * np.sqrt(np.mean((np.diff(q, axis=0)[last] / float(vehicle.pumps.max_flow)) ** 2, axis=0))
+    np.testing.assert_allclose(m["pump_activity_pct"], expect, rtol=1e-9)
+    np.testing.assert_allclose(rep.pump_activity_pct[0], expect, rtol=1e-4)
+    assert pump_activity_pct(traj, 1.0, window_s=0.25)[0] >= 0 and max(expect) > 0.1
 
 
 def _toy(theta):
@@ -159,27 +248,61 @@ check_every = 2
 """
 
 
+# 8 s of a 5 deg pitch step, perfect sensing: the hand-tuned gains overshoot 9.2 % and do not settle
+# in the 2 % band within the run; the recommended ones meet these targets (1.2 %, 4.8 s)
+TUNE8_TOML = (TUNE_TOML.replace("duration_s = 2.0", "duration_s = 8.0")
+              .replace("settling_time_s = 1.0", "settling_time_s = 6.0"))
+
+
 def test_cli_tune_writes_gains_figures_and_report(tmp_path, capsys):
     from jaxauv.cli import main
 
     path = tmp_path / "t.toml"
-    path.write_text(TUNE_TOML)
+    path.write_text(TUNE8_TOML.replace("steps = 3", "steps = 6\nstop_at_target = true"))
     out, plots = tmp_path / "gains.json", tmp_path / "plots"
     from jaxauv.tune import loss_trace_count
 
     traces = loss_trace_count()
-    assert main(["tune", "--scenario", str(path), "--out", str(out), "--plots", str(plots)]) == 0
-    assert loss_trace_count() - traces <= 1  # the loss is traced once, not once per optimiser step
+    assert main(["tune", "--scenario", str(path), "--out", str(out), "--plots", str(plots), "--gains", HAND]) == 0
+    assert loss_trace_count() - traces <= 2  # residuals+Jacobian and trial residuals: once each, not per step
     tuned = io.load_gains(str(out))
-    base = io.recommended_gains()
+    base = io.load_gains(HAND)
     np.testing.assert_array_equal(np.asarray(tuned.P)[:3], np.asarray(base.P)[:3])  # only pitch was free
-    assert float(tuned.P[3]) != float(base.P[3])
-    assert {p.name for p in plots.iterdir()} == {"step_responses.png", "loss.png", "tuning.json"}
     import json
 
     report = json.loads((plots / "tuning.json").read_text())
-    assert report["steps"] == 3 and report["free_gains"] == ["pitch.P", "pitch.I", "pitch.D", "pitch.N"]
-    assert report["after"][0]["axis"] == "pitch" and "after:" in capsys.readouterr().out
+    assert report["method"] == "lm"  # the default
+    assert report["free_gains"] == ["pitch.P", "pitch.I", "pitch.D", "pitch.N"]
+    after, before = report["after"][0], report["before"][0]
+    assert after["axis"] == "pitch" and after["plant"] == "paper"  # named as the file names the set
+    assert after["overshoot_target_pct"] == 5.0 and after["settling_target_s"] == 6.0
+    assert after["settling_band_pct"] == 2.0
+    assert before["settling_time_s"] is None and before["overshoot_pct"] > 9.0 and not before["meets"]
+    # LM meets both targets within its few steps, and says when
+    assert after["meets"] and after["overshoot_pct"] <= 5.0 and after["settling_time_s"] <= 6.0
+    assert report["improved"] and float(tuned.P[3]) != float(base.P[3])
+    assert report["reached"] is not None and report["reached"]["step"] <= 6
+    out_text = capsys.readouterr().out
+    assert "after:" in out_text and "<= 5]" in out_text and "2 % band" in out_text
+
+
+def test_cli_tune_never_writes_worse_gains(tmp_path, capsys):
+    # the start meets loose targets; Adam with a reckless learning rate wrecks the response, and the
+    # tuner must write the starting gains unchanged and say so
+    from jaxauv.cli import main
+
+    path = tmp_path / "t.toml"
+    path.write_text(TUNE8_TOML.replace("settling_time_s = 6.0", "settling_time_s = 6.0\nsettling_band_pct = 3.0")
+                    .replace("steps = 3", "steps = 4\nlearning_rate = 5.0")
+                    .replace("check_every = 2", "check_every = 1"))
+    out = tmp_path / "gains.json"
+    assert main(["tune", "--scenario", str(path), "--out", str(out), "--method", "adam"]) == 0
+    text = capsys.readouterr().out
+    assert "before: 1/1" in text and "writing the starting gains unchanged" in text
+    assert "3 % band" in text and "after: 1/1" in text
+    tuned, base = io.load_gains(str(out)), io.recommended_gains()
+    for k in "PIDN":
+        np.testing.assert_array_equal(np.asarray(getattr(tuned, k)), np.asarray(getattr(base, k)))
 
 
 @pytest.mark.parametrize("edit, key", [
@@ -188,6 +311,8 @@ def test_cli_tune_writes_gains_figures_and_report(tmp_path, capsys):
     ("settling_time_s = 1.0", "settling_time_s = -1.0"),
     ("[tuning]", "[tuning]\nwobble = 1"),
     ("[targets.pitch]", "[targets.rol]"),
+    ("settling_time_s = 1.0", "settling_time_s = 1.0\nsettling_band_pct = 100.0"),
+    ("steps = 3", "steps = 3\nmethod = \"newton\""),
 ])
 def test_cli_tune_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, edit, key):
     from jaxauv.cli import main
@@ -255,3 +380,12 @@ def test_bang_bang_time_from_the_plant_vector_field(x64):
         assert bang_bang_time(vehicle, axis, step) == pytest.approx(expected, rel=1e-9)
     # time grows as the square root of the step
     assert bang_bang_time(vehicle, "sway", 0.4) == pytest.approx(2 * bang_bang_time(vehicle, "sway", 0.1), rel=1e-12)
+
+
+@pytest.mark.parametrize("band", ["0", "100", "nan"])
+def test_cli_evaluate_bad_band_exits_2(band, capsys):
+    from jaxauv.cli import main
+
+    assert main(["evaluate", "--band-pct", band]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("jaxauv: error: --band-pct") and err.count("\n") == 1
