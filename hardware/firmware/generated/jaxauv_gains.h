@@ -28,7 +28,7 @@
     .hampel_n_sigma = 0x1.8000000000000p+1f, .hampel_lower = 0x1.47ae140000000p-7f, \
     .hampel_upper = 0x1.ff7cee0000000p+0f, .hampel_floor = 0x1.47ae140000000p-7f, \
     .angles = {0x1.921fb60000000p+0f, 0x1.f6a7a20000000p+1f, 0x1.5fdbbe0000000p+2f}, \
-    .mounts = {0.0f, 0x1.c3d0c00000000p-59f, -0x1.9999b80000000p-5f, 0.0f, -0x1.21a19a0000000p-5f, 0x1.21a19a0000000p-5f, 0.0f, 0x1.21a19a0000000p-5f, 0x1.21a19a0000000p-5f}, \
+    .mounts = {0.0f, 0x1.c3d09e0000000p-59f, -0x1.99999a0000000p-5f, 0.0f, -0x1.21a1860000000p-5f, 0x1.21a1860000000p-5f, 0.0f, 0x1.21a1860000000p-5f, 0x1.21a1860000000p-5f}, \
     .pipe_radius = 0x1.99999a0000000p-2f, .min_range = 0x1.47ae140000000p-7f, \
     .max_range = 0x1.0000000000000p+1f, .min_quality = 0x1.47ae140000000p-6f, \
     .bias_correction = {0.0f, 0.0f}, .kalman_q = {0x1.47ae140000000p-6f, 0x1.47ae140000000p-6f}, \
@@ -39,7 +39,7 @@
 #define JAXAUV_EST_START { \
     .position = {0.0f, 0.0f}, \
     .velocity = {0.0f, 0.0f}, \
-    .attitude = {0.0f, 0.0f, 0.0f}, .ranges = {0x1.6666640000000p-2f, 0x1.6666640000000p-2f, 0x1.6666640000000p-2f}, \
+    .attitude = {0.0f, 0.0f, 0.0f}, .ranges = {0x1.6666680000000p-2f, 0x1.6666680000000p-2f, 0x1.6666680000000p-2f}, \
     .position_std = 0x1.47ae140000000p-7f, .velocity_std = 0x1.47ae140000000p-7f }
 
 /* the first measurement: the controller's derivative filter starts at its negative */
