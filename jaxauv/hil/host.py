@@ -70,11 +70,18 @@ RAW_COLUMNS = (["imu_roll_deg", "imu_pitch_deg", "imu_yaw_deg", "imu_p_dps", "im
 class _Row:
     """What :func:`jaxauv.io.trajectory_table` reads, for one tick."""
 
-    def __init__(self, t, eta, nu, pump_flows, setpoint):
+    def __init__(self, t, eta, nu, pump_flows, setpoint, measurement):
         self.t = np.asarray([t], np.float64)
         self.eta, self.nu = np.asarray(eta, np.float64)[None], np.asarray(nu, np.float64)[None]
         self.pump_flows = np.asarray(pump_flows, np.float64)[None]
         self.setpoint = np.asarray(setpoint, np.float64)[None]
+        self.measurement = np.asarray(measurement, np.float64)[None]
+        self.contact_force = np.zeros(1)  # not written: the host cannot know the wall's force (see CsvLog)
+
+
+#: The simulate columns a HIL log has: all but wall_force_n, which only a simulation knows
+#: (readers take a log without it as one with no wall contact information).
+HIL_COLUMNS = [c for c in io.CSV_COLUMNS if c != "wall_force_n"]
 
 
 class CsvLog:
@@ -82,11 +89,12 @@ class CsvLog:
 
     def __init__(self, path):
         self.fh = open(path, "w")
-        self.fh.write(",".join(io.CSV_COLUMNS + RAW_COLUMNS) + "\n")
+        self.fh.write(",".join(HIL_COLUMNS + RAW_COLUMNS) + "\n")
         self.last_sync = time.monotonic()
 
     def write(self, row: _Row, raw):
-        values = np.concatenate([io.trajectory_table(row)[0], np.asarray(raw, np.float64)])
+        table = io.trajectory_table(row)[0][:len(HIL_COLUMNS) - 1]  # wall_force_n is the last column, left out
+        values = np.concatenate([row.t, table, np.asarray(raw, np.float64)])  # t_s = k Ts in float64
         if not np.all(np.isfinite(values)):
             raise ValueError("non-finite value in a trajectory row; not written")
         self.fh.write(",".join(f"{x:.9g}" for x in values) + "\n")
@@ -400,7 +408,7 @@ class HostLoop:
             sp_row = w.setpoint(tick)
             raw = self._raw_columns(s, flows, duty, fault)
             if self.mode == "paper-hil":
-                row = _Row(t, eta_now, nu_now, pump_now, sp)
+                row = _Row(t, eta_now, nu_now, pump_now, sp, np.zeros(5) if meas is None else np.asarray(meas, np.float64))
             else:
                 m = np.zeros(5) if meas is None else np.asarray(meas, np.float64)
                 att = np.zeros(3) if s is None else np.asarray(s.attitude_rad, np.float64)
@@ -409,7 +417,7 @@ class HostLoop:
                 rates = np.zeros(3) if s is None else np.asarray(s.rates_radps, np.float64)
                 eta = [x_dead, m[1], m[2], roll, m[3], m[4]]
                 nu = [m[0], vw[0], vw[1], *rates]
-                row = _Row(t, eta, nu, delivered, sp_row)
+                row = _Row(t, eta, nu, delivered, sp_row, m)
                 x_dead += m[0] * self.period
                 prev_meas = m
                 delivered = delivered + lag * (np.asarray(flows, np.float64) - delivered)
