@@ -87,7 +87,8 @@ def test_host_loop_tethered_real_time(due, world, scenario, tmp_path):
           f"latency p99 {stats['controller_latency_ms']['p99']:.2f} ms")
     # the file identify reads: simulate's columns, then the raw readings
     log = io.read_trajectory_csv(tmp_path / "trajectory.csv")
-    assert len(log["t_s"]) == 20 and list(log)[:len(io.CSV_COLUMNS)] == io.CSV_COLUMNS
+    hil_columns = [c for c in io.CSV_COLUMNS if c != "wall_force_n"]  # only a simulation knows the wall's force
+    assert len(log["t_s"]) == 20 and list(log)[:len(hil_columns)] == hil_columns
     assert np.allclose(np.diff(log["t_s"]), 0.1)
     # the Due drove the pumps with what the host sent: the duties in its log are the host's
     duties = np.stack([log[f"duty{i}"] for i in range(1, 8)], 1)
