@@ -402,7 +402,7 @@ def build_parser():
     s.add_argument("--window-s", type=float, help="multiple-shooting window length (default 10 s)")
     from .hil.cli import register as register_hardware  # hil, virtual-due, deploy
     register_hardware(sub)
-    from .firmware_export import register as _register_firmware  # export-c, pil
+    from .hil.export_c import register as _register_firmware  # export-c, pil
     _EXTRA_HANDLERS.update(_register_firmware(sub))
     from .robustness.cli import register as register_robustness
     register_robustness(sub)

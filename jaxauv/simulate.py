@@ -189,6 +189,14 @@ def controller_for(vehicle: Vehicle, gains: Gains, scenario: Scenario) -> Contro
     )
 
 
+def scenario_wall(vehicle: Vehicle, scenario: Scenario):
+    """The pipe wall's contact constants for this hull (None in open water), the scenario's logic deciding
+    hard or smooth contact: what every plant of the closed loop steps with (simulation, emulated Due, PIL)."""
+    pipe = scenario.pipe
+    return None if pipe.wall is None else wall_constants(pipe.wall, pipe.radius, vehicle,
+                                                         smooth=scenario.logic == "smooth")
+
+
 _TRACES = {"rollout": 0}
 
 
@@ -230,8 +238,7 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
     dt = scenario.dt.astype(dtype)
 
     pipe = scenario.pipe
-    wall = None if pipe.wall is None else wall_constants(pipe.wall, pipe.radius, vehicle,
-                                                         smooth=scenario.logic == "smooth")
+    wall = scenario_wall(vehicle, scenario)
     hull_radius = vehicle.radius
     length = vehicle.length
 

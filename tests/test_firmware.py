@@ -18,7 +18,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 FW = ROOT / "hardware" / "firmware"
-EXACT = {"XLA_FLAGS": "--xla_backend_optimization_level=0 --xla_cpu_max_isa=AVX"}  # firmware_export.XLA_EXACT_FLAGS
+EXACT = {"XLA_FLAGS": "--xla_backend_optimization_level=0 --xla_cpu_max_isa=AVX"}  # jaxauv.hil.export_c.XLA_EXACT_FLAGS
 GOLDEN_LINE = re.compile(r"golden: (\d+) ticks, (\d+) mismatches, max ULP (\d+)")
 
 
@@ -94,7 +94,7 @@ def _golden_result(text):
 
 def test_golden_layout_is_the_c_header():
     """tests and C read the same file: the C structs list the Python fields in order, with their types."""
-    from jaxauv.firmware_export import HEADER, RECORD, XLA_EXACT_FLAGS
+    from jaxauv.hil.export_c import HEADER, RECORD, XLA_EXACT_FLAGS
 
     assert EXACT["XLA_FLAGS"].split() == list(XLA_EXACT_FLAGS)
     text = (FW / "test" / "golden.h").read_text()
@@ -122,7 +122,7 @@ def test_export_c_refuses_what_the_firmware_lacks(tmp_path, monkeypatch, capsys)
 
 def test_golden_run_reaches_every_branch(golden):
     """The vectors exercise saturation, the yaw wrap, lost fixes and non-finite inputs (else 0 mismatches says little)."""
-    from jaxauv.firmware_export import HEADER, RECORD, _dtype
+    from jaxauv.hil.export_c import HEADER, RECORD, _dtype
 
     s = json.loads((golden / "golden.json").read_text())
     assert s["ticks"] >= 2000 and s["xla_flags"]
@@ -178,7 +178,7 @@ def test_host_golden_bit_exact(goldens, build_dir, which):
 def test_host_golden_sees_a_one_ulp_change(golden, build_dir, tmp_path):
     """The replay is not blind: one flow of one tick moved by one ULP is a mismatch of 1 ULP."""
     need("make", "cc")
-    from jaxauv.firmware_export import HEADER, RECORD, _dtype
+    from jaxauv.hil.export_c import HEADER, RECORD, _dtype
 
     blob = bytearray((golden / "golden.bin").read_bytes())
     hd, rd = _dtype(HEADER), _dtype(RECORD)

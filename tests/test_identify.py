@@ -24,6 +24,9 @@ TRUE = {k: -COEFFICIENT_SETS["paper"][k] * s for k, s in SCALE.items()}  # SNAME
 TRUE_GEOMETRY = dict(zip(identify.GEOMETRY_KEYS, (1.935e-5, 1.368e-5, 0.3105)))  # paper_jets()
 NOISE = np.array([0.002] * 3 + [np.radians(0.1)] * 3 + [0.002] * 3 + [np.radians(0.1)] * 3)  # SI, CHANNELS order
 DURATION, HOLD = 40.0, 10.0
+# A pipe wide enough that no log touches its wall: the pitch/yaw log drifts 0.34 m sideways, and a contact
+# ends fit windows (identify models the water only), which would leave fewer than the 12 windows counted below.
+PIPE = 2.0
 D10 = np.radians(10.0)
 # (axes stepped with their amplitude, surge setpoints in turn): one log each
 RUNS = (({1: 0.3}, (0.15, 0.0)), ({2: 0.3}, (0.05, 0.2)), ({3: D10, 4: D10}, (0.1, 0.0)))
@@ -49,7 +52,7 @@ def logs(tmp_path_factory):
     with jax.enable_x64(True):
         truth = jaxauv.make_vehicle(hydro=jaxauv.coefficients("paper", **TRUE))
         for i, (steps, surge) in enumerate(RUNS):
-            scenario = jaxauv.make_scenario(_schedule(steps, surge), duration=DURATION, pipe_diameter=0.8)
+            scenario = jaxauv.make_scenario(_schedule(steps, surge), duration=DURATION, pipe_diameter=PIPE)
             traj = jaxauv.simulate(truth, jaxauv.recommended_gains(), scenario)
             noisy = rng.normal(size=(traj.t.shape[0], 12)) * NOISE
             traj = eqx.tree_at(lambda t: (t.eta, t.nu), traj, (traj.eta + noisy[:, :6], traj.nu + noisy[:, 6:]))

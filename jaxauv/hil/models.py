@@ -28,9 +28,9 @@ from ..controller import controller_init, controller_step
 from ..dynamics import PlantInput, plant_constants
 from ..imu import IMUReading
 from ..io import ConfigError
-from ..plant import plant_init, plant_substeps
+from ..plant import pipe_substeps, plant_init
 from ..sensors import SensorReading, draw_noise, perfect_measurement, sensors_estimate, sensors_init, sensors_measure
-from ..simulate import controller_for
+from ..simulate import controller_for, scenario_wall
 from . import messages as M
 from . import protocol as P
 
@@ -54,8 +54,10 @@ def _control(params, state, setpoint, measurement):
 
 
 @eqx.filter_jit
-def _plant(consts, plant, flows, current, dt, substeps):
-    return plant_substeps(consts, plant, PlantInput(flow_command=flows, current=current), dt, substeps)
+def _plant(consts, wall, plant, flows, current, dt, substeps):
+    # the pipe wall as simulate has it (the same skip of far periods, so the same numbers)
+    return pipe_substeps(consts, plant, PlantInput(flow_command=flows, current=current), dt, substeps, wall,
+                         skip_far=True)[0]
 
 
 
@@ -73,6 +75,7 @@ class World:
         self.period = float(np.asarray(scenario.control_period))
         self.controller = controller_for(vehicle, gains, scenario)
         self.consts = plant_constants(vehicle)
+        self.wall = scenario_wall(vehicle, scenario)
         self.pipe = scenario.pipe
         self.current = scenario.current.astype(self.dtype)
         self.dt = scenario.dt.astype(self.dtype)
@@ -112,7 +115,7 @@ class World:
                         jnp.asarray(setpoint, self.dtype), measurement)
 
     def plant_period(self, plant, flows):
-        return _plant(self.consts, plant, jnp.asarray(flows, self.dtype), self.current, self.dt,
+        return _plant(self.consts, self.wall, plant, jnp.asarray(flows, self.dtype), self.current, self.dt,
                       self.scenario.substeps)
 
     def warm_up(self):

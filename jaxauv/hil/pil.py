@@ -12,7 +12,7 @@ it (the "shadow"), for the columns ACTUATORS does not carry (the per-axis
 commands, whether the sonars gave a fix) and as a live check of the firmware.
 
 The image is built for the scenario (its gains header from
-:func:`jaxauv.firmware_export.firmware_header`), so the firmware's compiled-in
+:func:`jaxauv.hil.export_c.firmware_header`), so the firmware's compiled-in
 geometry and filter settings are the scenario's.  QEMU's serial port is a Unix
 socket; QEMU is killed on every exit path.
 """
@@ -183,9 +183,9 @@ def run_pil(vehicle, gains, scenario, seed, workdir, *, failsafe=False, progress
 
     from ..controller import controller_step
     from ..dynamics import PlantInput, plant_constants
-    from ..firmware_export import firmware_header, initial_states
-    from ..plant import plant_init, plant_substeps
-    from ..simulate import Trajectory
+    from .export_c import firmware_header, initial_states
+    from ..plant import pipe_substeps, plant_init
+    from ..simulate import Trajectory, scenario_wall
     from ..sensors import draw_noise, sensors_estimate, sensors_measure
     from ..sonar import wall_clearance
 
@@ -200,6 +200,7 @@ def run_pil(vehicle, gains, scenario, seed, workdir, *, failsafe=False, progress
     plant = plant_init(vehicle, scenario.eta0, scenario.nu0)
     setpoints = np.broadcast_to(np.asarray(scenario.setpoint, np.float32), (scenario.ticks, 5))
     consts = plant_constants(vehicle)
+    wall = scenario_wall(vehicle, scenario)
     current, dt = scenario.current.astype(dtype), scenario.dt.astype(dtype)
 
     @eqx.filter_jit
@@ -212,16 +213,18 @@ def run_pil(vehicle, gains, scenario, seed, workdir, *, failsafe=False, progress
 
     @eqx.filter_jit
     def advance(plant, flows):
-        return plant_substeps(consts, plant, PlantInput(flow_command=flows, current=current), dt, scenario.substeps)
+        # the pipe wall as simulate has it (the same skip of far periods, so the same numbers)
+        return pipe_substeps(consts, plant, PlantInput(flow_command=flows, current=current), dt, scenario.substeps,
+                             wall, skip_far=True)
 
     range_lsb = float(np.float32(sensors.range_lsb))
     max_flow = np.float32(vehicle.pumps.max_flow)
     rec = {k: [] for k in ("eta", "nu", "meas", "cmd", "flows", "pump", "clear", "fix", "shadow_meas",
-                           "shadow_flows")}
+                           "shadow_flows", "force", "station", "ny", "nz")}
     rtt = []
     # compile both before arming: the first stream message must follow ARM within the failsafe timeout
     jax.block_until_ready(sense(sens, plant, jax.tree.map(lambda x: x[0], noise), ctrl, jnp.asarray(setpoints[0])))
-    jax.block_until_ready(advance(plant, jnp.zeros(7, dtype)))
+    jax.block_until_ready(advance(plant, jnp.zeros(7, dtype))[0])
     with Qemu(elf, workdir) as q:
         link = Link(q.sock)
         link.wait(lambda m: isinstance(m, P.Status), timeout=20.0)  # booted
@@ -245,7 +248,9 @@ def run_pil(vehicle, gains, scenario, seed, workdir, *, failsafe=False, progress
                             ("cmd", ctrl.command), ("flows", flows), ("pump", plant.flows), ("clear", clear),
                             ("fix", fix_valid), ("shadow_meas", meas), ("shadow_flows", shadow_flows)):
                 rec[name].append(np.asarray(v))
-            plant = advance(plant, jnp.asarray(flows))
+            plant, touch = advance(plant, jnp.asarray(flows))
+            for name, v in (("force", touch.force), ("station", touch.station), ("ny", touch.ny), ("nz", touch.nz)):
+                rec[name].append(np.asarray(v))
             if progress:
                 progress(k + 1, scenario.ticks)
         stats = {"ticks": scenario.ticks, "rejected_by_host": link.decoder.rejected}
@@ -260,6 +265,8 @@ def run_pil(vehicle, gains, scenario, seed, workdir, *, failsafe=False, progress
     t = np.arange(scenario.ticks, dtype=np.float32) * np.float32(scenario.control_period)
     traj = Trajectory(t=t, eta=arr["eta"], nu=arr["nu"], setpoint=np.asarray(setpoints), measurement=arr["meas"],
                       command=arr["cmd"], flows=arr["flows"], pump_flows=arr["pump"], wall_clearance=arr["clear"],
+                      contact_force=arr["force"], contact_station=arr["station"],
+                      contact_angle=_contact_angles(arr["force"], arr["ny"], arr["nz"]),
                       fix_valid=arr["fix"], faults=np.asarray(faults))
     stats.update({
         "round_trip_ms_median": float(np.median(rtt) * 1e3), "round_trip_ms_p99": float(np.percentile(rtt, 99) * 1e3),
@@ -330,7 +337,7 @@ def cmd_pil(args):
         if ticks < 1:
             raise io.ConfigError(f"--duration: {args.duration} s is shorter than one control period")
         scenario = dataclasses.replace(scenario, ticks=ticks)
-    from ..firmware_export import check_supported
+    from .export_c import check_supported
     try:
         check_supported(scenario)
     except ValueError as exc:
@@ -346,3 +353,11 @@ def cmd_pil(args):
     io.atomic_write(os.path.join(args.out, "pil.json"), json.dumps(stats, indent=2) + "\n")
     print(f"wrote {args.out}/trajectory.csv, metrics.json, pil.json "
           f"(firmware vs JAX measurement max {stats['firmware_vs_jax_measurement_max_abs']:.3g})")
+
+
+def _contact_angles(force, ny, nz):
+    """Where around the pipe each tick's contact was, as :func:`jaxauv.simulate.rollout` records it."""
+    from ..wall import contact_angle
+
+    hit = force > 0
+    return np.where(hit, np.asarray(contact_angle(ny, np.where(hit, nz, -1.0))), 0.0)

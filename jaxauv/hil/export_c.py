@@ -140,7 +140,7 @@ def _heading_frame(x):
     """
     import jax.numpy as jnp
 
-    from ._util import wrap_angle
+    from .._util import wrap_angle
 
     x = jnp.asarray(x)
     return jnp.concatenate([x[:4], wrap_angle(x[4:5] + jnp.pi)])
@@ -152,11 +152,11 @@ def golden_run(vehicle, gains, scenario, key, setpoints, inj):
     import jax
     import jax.numpy as jnp
 
-    from .controller import controller_init, controller_step
-    from .dynamics import PlantInput, plant_constants
-    from .plant import plant_init, plant_substeps
-    from .sensors import draw_noise, perfect_measurement, sensors_estimate, sensors_init, sensors_measure
-    from .simulate import controller_for
+    from ..controller import controller_init, controller_step
+    from ..dynamics import PlantInput, plant_constants
+    from ..plant import pipe_substeps, plant_init
+    from ..sensors import draw_noise, perfect_measurement, sensors_estimate, sensors_init, sensors_measure
+    from ..simulate import controller_for, scenario_wall
 
     ticks = setpoints.shape[0]
     plant0 = plant_init(vehicle, scenario.eta0, scenario.nu0)
@@ -170,6 +170,7 @@ def golden_run(vehicle, gains, scenario, key, setpoints, inj):
     @eqx.filter_jit
     def run(vehicle, params, sensors, pipe, current, dt, carry0, xs):
         consts = plant_constants(vehicle)
+        wall = scenario_wall(vehicle, scenario)
 
         def tick(carry, x):
             plant, ctrl, sens = carry
@@ -186,8 +187,8 @@ def golden_run(vehicle, gains, scenario, key, setpoints, inj):
             sp_c = jnp.where(inj["sp_inf"], jnp.inf, _heading_frame(sp))
             meas_c = jnp.where(inj["meas_nan"], jnp.nan, _heading_frame(meas))
             ctrl, flows = controller_step(params, ctrl, sp_c, meas_c)
-            nxt = plant_substeps(consts, plant, PlantInput(flow_command=flows, current=current), dt,
-                                 scenario.substeps)
+            nxt = pipe_substeps(consts, plant, PlantInput(flow_command=flows, current=current), dt,
+                                scenario.substeps, wall)[0]  # the closed loop in the pipe, as simulate runs it
             out = dict(raw_attitude=raw.imu.attitude, raw_rates=raw.imu.rates, raw_accel=raw.imu.accel,
                        raw_ranges=raw.ranges,
                        raw_echo=raw.echo.astype(jnp.uint32), raw_surge=raw.surge.astype(jnp.float32)[None],
@@ -210,10 +211,10 @@ def golden_run(vehicle, gains, scenario, key, setpoints, inj):
 
 def initial_states(vehicle, gains, scenario, key):
     """What the firmware starts from in a run of ``scenario``: controller, its first measurement, sensor state."""
-    from .controller import controller_init
-    from .plant import plant_init
-    from .sensors import perfect_measurement, sensors_init
-    from .simulate import controller_for
+    from ..controller import controller_init
+    from ..plant import plant_init
+    from ..sensors import perfect_measurement, sensors_init
+    from ..simulate import controller_for
 
     import jax
 
@@ -382,8 +383,8 @@ def cmd_export_c(args):
         if code:
             raise SystemExit(code)
         return
-    from . import io
-    from .cli import _gains
+    from .. import io
+    from ..cli import _gains
 
     path = args.scenario or str(io.resources.files("jaxauv") / "data" / "table4_set1.toml")
     vehicle, scenario, seed = io.load_scenario_with_seed(path)
@@ -420,6 +421,6 @@ def register(sub):
 
 def _cmd_pil(args):
     # imported here: the link code (and its cobs dependency) only when pil runs
-    from .hil.pil import cmd_pil
+    from .pil import cmd_pil
 
     return cmd_pil(args)
