@@ -178,8 +178,8 @@ def test_files_hold_the_digits_of_the_run(logs):
     numbers = re.findall(r"-?\d+\.\d+(?:e-?\d+)?", metrics)
     assert numbers and all(n == str(np.float32(n)) for n in numbers), numbers
     doc = json.loads(metrics)
-    assert set(doc["sway"]) == {"rise_time_s", "settling_time_s", "overshoot_pct", "peak_m", "peak_time_s",
-                                "steady_state_error_m"}
+    assert set(doc["sway"]) == {"rise_time_s", "settling_time_s", "settling_band_pct", "overshoot_pct", "peak_m",
+                                "peak_time_s", "steady_state_error_m"}
     assert {"peak_deg", "steady_state_error_deg"} <= set(doc["pitch"]) and "peak_mps" in doc["surge"]
 
 
