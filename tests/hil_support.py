@@ -6,6 +6,7 @@ finaliser, so a hung pty cannot hang the suite.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
@@ -156,3 +157,14 @@ class Client:
 
     def close(self):
         self.link.close()
+
+
+@contextlib.contextmanager
+def running_due(scenario, base, *args):
+    """A virtual-due process whose port is up, closed (and killed) however the block ends."""
+    proc = DueProcess(scenario, base, *args)
+    try:
+        proc.wait_port()
+        yield proc
+    finally:
+        proc.close()

@@ -22,12 +22,8 @@ def scenario(tmp_path_factory):
 @pytest.fixture(scope="module")
 def due(scenario, tmp_path_factory):
     # compiled-in gains other than the host's: an onboard run flies the host's only if the upload worked
-    proc = H.DueProcess(scenario, tmp_path_factory.getbasetemp(), "--lockstep", "--gains", "paper")
-    try:
-        proc.wait_port()
+    with H.running_due(scenario, tmp_path_factory.getbasetemp(), "--lockstep", "--gains", "paper") as proc:
         yield proc
-    finally:
-        proc.close()
 
 
 @pytest.fixture(scope="module")

@@ -28,12 +28,8 @@ def scenario(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def due(scenario, tmp_path_factory):
-    proc = H.DueProcess(scenario, tmp_path_factory.getbasetemp())
-    try:
-        proc.wait_port()
+    with H.running_due(scenario, tmp_path_factory.getbasetemp()) as proc:
         yield proc
-    finally:
-        proc.close()
 
 
 @pytest.fixture(scope="module")
