@@ -23,7 +23,7 @@ CORE = fw_math.c pid.c controller.c estimator.c
 APP_SRC = $(CORE) failsafe.c gains_store.c protocol.c app.c
 BOARD_SRC = $(APP_SRC) m3/startup.c m3/board_mps2.c
 HEADERS = $(wildcard *.h include/*.h test/*.h m3/*.h) $(GAINS_DIR)/jaxauv_gains.h
-GOLDEN_SRC = $(CORE) test/golden_replay.c
+GOLDEN_SRC = $(CORE) test/golden_replay.c test/golden_params.c
 
 .PHONY: all host unit test-golden m3 m3-golden m3-bench arduino-src clean
 all: host
@@ -36,9 +36,9 @@ $(BUILD)/m3/jaxauv_mps2.elf: $(BOARD_SRC) m3/mps2_an385.ld $(HEADERS)
 m3: $(BUILD)/m3/jaxauv_mps2.elf
 	$(ARM_SIZE) $<
 
-$(BUILD)/m3/bench.elf: $(CORE) m3/bench.c m3/semihost.c m3/startup.c m3/mps2_an385.ld $(HEADERS)
+$(BUILD)/m3/bench.elf: $(CORE) test/golden_params.c m3/bench.c m3/semihost.c m3/startup.c m3/mps2_an385.ld $(HEADERS)
 	@mkdir -p $(dir $@)
-	$(ARM_CC) $(CFLAGS_M3) $(LDFLAGS_M3) -o $@ $(CORE) m3/bench.c m3/semihost.c m3/startup.c -lm
+	$(ARM_CC) $(CFLAGS_M3) $(LDFLAGS_M3) -o $@ $(CORE) test/golden_params.c m3/bench.c m3/semihost.c m3/startup.c -lm
 
 m3-bench: $(BUILD)/m3/bench.elf
 	@test -n "$(GOLDEN)" || { echo "make m3-bench GOLDEN=DIR (a jaxauv export-c directory)"; exit 2; }

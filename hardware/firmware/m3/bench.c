@@ -10,6 +10,7 @@
 #include "estimator.h"
 #include "fw_math.h"
 #include "golden.h"
+#include "golden_params.h"
 #include "golden_io.h"
 
 #define INSNS_PER_COUNT 40u /* 1 ns per instruction / 25 MHz */
@@ -41,35 +42,8 @@ int golden_main(void)
     int fd = gv_open(path);
     if (fd < 0 || gv_read(fd, &h, sizeof h) != (long)sizeof h || h.magic != GOLDEN_MAGIC) gv_exit(2);
     ctl_params_t cp;
-    memset(&cp, 0, sizeof cp);
-    for (int i = 0; i < FW_AXES; i++) {
-        cp.pid.P[i] = h.P[i]; cp.pid.I[i] = h.I[i]; cp.pid.D[i] = h.D[i]; cp.pid.N[i] = h.N[i];
-        cp.pid.output_limit[i] = h.output_limit[i];
-        cp.pid.angular[i] = i == 4;
-    }
-    cp.pid.period = h.period;
-    cp.pid.anti_windup = (uint8_t)h.anti_windup;
-    cp.pid.form = (uint8_t)h.form;
-    memcpy(cp.table, h.table, sizeof cp.table);
-    cp.max_flow = h.max_flow;
-    cp.mixer = (uint8_t)h.mixer;
-    cp.actuation = (uint8_t)h.actuation;
-    cp.derivative_on_measurement = (uint8_t)h.derivative_on_measurement;
     est_params_t ep;
-    memset(&ep, 0, sizeof ep);
-    ep.estimator = (uint8_t)h.estimator; ep.attitude_filter = (uint8_t)h.attitude_filter;
-    ep.attitude_gain = h.attitude_gain; ep.attitude_period = h.attitude_period;
-    ep.hampel_n_sigma = h.hampel_n_sigma; ep.hampel_lower = h.hampel_lower; ep.hampel_upper = h.hampel_upper;
-    ep.hampel_floor = h.hampel_floor;
-    memcpy(ep.angles, h.angles, sizeof ep.angles);
-    memcpy(ep.mounts, h.mounts, sizeof ep.mounts);
-    ep.pipe_radius = h.pipe_radius; ep.min_range = h.min_range; ep.max_range = h.max_range;
-    ep.min_quality = h.min_quality;
-    memcpy(ep.bias_correction, h.bias_correction, sizeof ep.bias_correction);
-    memcpy(ep.kalman_q, h.kalman_q, sizeof ep.kalman_q);
-    memcpy(ep.kalman_r, h.kalman_r, sizeof ep.kalman_r);
-    ep.kalman_period = h.kalman_period;
-    ep.sonar_every = h.sonar_every;
+    golden_params(&h, &cp, &ep);
     est_start_t st;
     for (int a = 0; a < 2; a++) { st.position[a] = h.est0_kalman_mean[2 * a]; st.velocity[a] = h.est0_kalman_mean[2 * a + 1]; }
     memcpy(st.attitude, h.est0_attitude0, sizeof st.attitude);

@@ -10,6 +10,7 @@
 #include "controller.h"
 #include "estimator.h"
 #include "golden.h"
+#include "golden_params.h"
 #include "golden_io.h"
 
 static uint32_t ulp_distance(float a, float b)
@@ -80,42 +81,8 @@ int golden_main(void)
         gv_exit(2);
     }
     ctl_params_t cp;
-    memset(&cp, 0, sizeof cp);
-    for (int i = 0; i < FW_AXES; i++) {
-        cp.pid.P[i] = h.P[i]; cp.pid.I[i] = h.I[i]; cp.pid.D[i] = h.D[i]; cp.pid.N[i] = h.N[i];
-        cp.pid.output_limit[i] = h.output_limit[i];
-        cp.pid.angular[i] = i == 4;
-    }
-    cp.pid.period = h.period;
-    cp.pid.form = (uint8_t)h.form;
-    cp.pid.anti_windup = (uint8_t)h.anti_windup;
-    memcpy(cp.table, h.table, sizeof cp.table);
-    cp.max_flow = h.max_flow;
-    cp.mixer = (uint8_t)h.mixer;
-    cp.actuation = (uint8_t)h.actuation;
-    cp.derivative_on_measurement = (uint8_t)h.derivative_on_measurement;
-
     est_params_t ep;
-    memset(&ep, 0, sizeof ep);
-    ep.estimator = (uint8_t)h.estimator;
-    ep.attitude_filter = (uint8_t)h.attitude_filter;
-    ep.attitude_gain = h.attitude_gain;
-    ep.attitude_period = h.attitude_period;
-    ep.hampel_n_sigma = h.hampel_n_sigma;
-    ep.hampel_lower = h.hampel_lower;
-    ep.hampel_upper = h.hampel_upper;
-    ep.hampel_floor = h.hampel_floor;
-    memcpy(ep.angles, h.angles, sizeof ep.angles);
-    memcpy(ep.mounts, h.mounts, sizeof ep.mounts);
-    ep.pipe_radius = h.pipe_radius;
-    ep.min_range = h.min_range;
-    ep.max_range = h.max_range;
-    ep.min_quality = h.min_quality;
-    memcpy(ep.bias_correction, h.bias_correction, sizeof ep.bias_correction);
-    memcpy(ep.kalman_q, h.kalman_q, sizeof ep.kalman_q);
-    memcpy(ep.kalman_r, h.kalman_r, sizeof ep.kalman_r);
-    ep.kalman_period = h.kalman_period;
-    ep.sonar_every = h.sonar_every;
+    golden_params(&h, &cp, &ep);
 
     ctl_state_t cs;
     memcpy(cs.pid.integrator, h.ctl0_integrator, sizeof cs.pid.integrator);

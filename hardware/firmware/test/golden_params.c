@@ -1,0 +1,44 @@
+/* The controller's and the estimator's parameters from a golden-vector file's header: one reader for
+ * the replay (host and Cortex-M3) and the instruction bench, so both run what export-c wrote. */
+#include <string.h>
+
+#include "golden_params.h"
+
+void golden_params(const golden_header_t *h, ctl_params_t *cp, est_params_t *ep)
+{
+    memset(cp, 0, sizeof *cp);
+    for (int i = 0; i < FW_AXES; i++) {
+        cp->pid.P[i] = h->P[i]; cp->pid.I[i] = h->I[i]; cp->pid.D[i] = h->D[i]; cp->pid.N[i] = h->N[i];
+        cp->pid.output_limit[i] = h->output_limit[i];
+        cp->pid.angular[i] = i == 4;
+    }
+    cp->pid.period = h->period;
+    cp->pid.form = (uint8_t)h->form;
+    cp->pid.anti_windup = (uint8_t)h->anti_windup;
+    memcpy(cp->table, h->table, sizeof cp->table);
+    cp->max_flow = h->max_flow;
+    cp->mixer = (uint8_t)h->mixer;
+    cp->actuation = (uint8_t)h->actuation;
+    cp->derivative_on_measurement = (uint8_t)h->derivative_on_measurement;
+
+    memset(ep, 0, sizeof *ep);
+    ep->estimator = (uint8_t)h->estimator;
+    ep->attitude_filter = (uint8_t)h->attitude_filter;
+    ep->attitude_gain = h->attitude_gain;
+    ep->attitude_period = h->attitude_period;
+    ep->hampel_n_sigma = h->hampel_n_sigma;
+    ep->hampel_lower = h->hampel_lower;
+    ep->hampel_upper = h->hampel_upper;
+    ep->hampel_floor = h->hampel_floor;
+    memcpy(ep->angles, h->angles, sizeof ep->angles);
+    memcpy(ep->mounts, h->mounts, sizeof ep->mounts);
+    ep->pipe_radius = h->pipe_radius;
+    ep->min_range = h->min_range;
+    ep->max_range = h->max_range;
+    ep->min_quality = h->min_quality;
+    memcpy(ep->bias_correction, h->bias_correction, sizeof ep->bias_correction);
+    memcpy(ep->kalman_q, h->kalman_q, sizeof ep->kalman_q);
+    memcpy(ep->kalman_r, h->kalman_r, sizeof ep->kalman_r);
+    ep->kalman_period = h->kalman_period;
+    ep->sonar_every = h->sonar_every;
+}
