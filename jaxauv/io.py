@@ -81,12 +81,17 @@ def _unknown(path, section, key, known) -> ConfigError:
     return ConfigError(f"{path}: [{section}] {key}: unknown key (known: {', '.join(sorted(known))})")
 
 
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
 def _number(path, where, value, *, positive=False, nonnegative=False):
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"{path}: {where}: expected a number, got {value!r}")
     value = float(value)
     if not math.isfinite(value):
         raise ConfigError(f"{path}: {where}: must be finite, got {value}")
+    if abs(value) > _F32_MAX:  # it would reach the run (and the firmware) as an infinity
+        raise ConfigError(f"{path}: {where}: {value:g} overflows float32, the run's float type (largest {_F32_MAX:.4g})")
     if positive and value <= 0:
         raise ConfigError(f"{path}: {where}: must be > 0, got {value}")
     if nonnegative and value < 0:

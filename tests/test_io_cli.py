@@ -97,6 +97,7 @@ GAINS = {"surge": {"P": 1, "I": 0.5, "D": 0, "N": 10}, "sway": {"P": 10, "I": 0.
     (json.dumps({**GAINS, "yaw": {**GAINS["yaw"], "Kp": 1}}), "yaw.Kp: unknown gain"),
     (json.dumps({**GAINS, "yaw": {**GAINS["yaw"], "N": 30}}), "N * Ts"),
     (json.dumps({**GAINS, "yaw": {**GAINS["yaw"], "P": "big"}}), "yaw.P: expected a number"),
+    (json.dumps({**GAINS, "surge": {**GAINS["surge"], "P": 1e39}}), "surge.P: 1e+39 overflows float32"),
 ])
 def test_bad_gains(tmp_path, capsys, text, fragment):
     scen = write(tmp_path, "s.toml", GOOD)
