@@ -1,6 +1,6 @@
 """The real-time host loop against the emulated Due over a pty, and lockstep HIL against simulate.
 
-    python experiments/hil_soak.py [--minutes M] [--lockstep-s S] [--json]
+    python experiments/hil_soak.py [--minutes M] [--lockstep-s S] [--normal-priority] [--json]
 
 1. Soak: ``jaxauv virtual-due`` in its own process (real time, 10 Hz), the
    host loop (:class:`jaxauv.hil.host.HostLoop`, tethered mode: the
@@ -95,22 +95,30 @@ def _world(path):
     return w
 
 
-def soak(minutes, tmp):
+def _policy(pid):
+    return "SCHED_FIFO" if os.sched_getscheduler(pid) == os.SCHED_FIFO else "normal"
+
+
+def soak(minutes, tmp, realtime=True):
     path = _scenario(tmp, 60.0)
-    due = _Due(path)
+    due = _Due(path, *(["--realtime"] if realtime else []))
+    load0 = os.getloadavg()[0]
     try:
         world = _world(path)
         link = Link(open_port(due.port))
         try:
             loop = HostLoop(world, link, mode="tethered", duration=minutes * 60.0, out_dir=tmp,
-                            port_name=due.port, status=open(os.devnull, "w"))
+                            port_name=due.port, status=open(os.devnull, "w"), realtime=realtime)
             code = loop.run()
+            due_policy = _policy(due.proc.pid)
         finally:
             link.close()
         due.wait_disconnected()
         stats = loop.stats()
         due_failsafes = [o for o in due.log if o.get("event") == "failsafe"]
         return {"minutes": minutes, "exit": code, "periods": stats["periods"],
+                "host_scheduling": stats["scheduling"], "due_scheduling": due_policy,
+                "load_avg_1min": [round(load0, 2), round(os.getloadavg()[0], 2)],
                 "missed_deadlines": stats["missed_deadlines"],
                 "tick_jitter_ms": stats["tick_jitter_ms"], "controller_latency_ms": stats["controller_latency_ms"],
                 "sensors_to_command_ms": stats["sensors_to_command_ms"],
@@ -151,10 +159,14 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--minutes", type=float, default=1.0, help="soak length (default 1)")
     p.add_argument("--lockstep-s", type=float, default=30.0, help="lockstep comparison length (default 30)")
+    p.add_argument("--normal-priority", action="store_true",
+                   help="run the host loop and the emulated Due at normal priority (default: SCHED_FIFO where "
+                        "permitted, as a HIL host and the real Due run)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        out = {"lockstep": lockstep(args.lockstep_s, tmp), "soak": soak(args.minutes, tmp)}
+        out = {"lockstep": lockstep(args.lockstep_s, tmp),
+               "soak": soak(args.minutes, tmp, realtime=not args.normal_priority)}
     if args.json:
         print(json.dumps(out, indent=2))
         return
@@ -168,6 +180,8 @@ def main():
           f"SENSORS->COMMAND p99 {r['p99']:.3f} ms")
     print(f"  frames rejected host {s['frames_rejected_host']} / Due {s['frames_rejected_due']}, stale-SENSORS "
           f"ticks {s['stale_sensor_ticks']}, Due failsafe events {s['due_failsafe_events']}, exit {s['exit']}")
+    print(f"  host {s['host_scheduling']}; Due {s['due_scheduling']}; load average {s['load_avg_1min'][0]} at the "
+          f"start, {s['load_avg_1min'][1]} at the end")
 
 
 if __name__ == "__main__":

@@ -339,3 +339,44 @@ def test_firmware_rules_without_io(world):
     # latched: a fresh command now is refused
     (nak,), _, stepped = fw.handle(P.Command(seq=5, armed=True, duty=(0.5,) * 7), 1.5, d)
     assert nak.reason == M.NAK_REASON["wrong_state"] and not stepped and fw.duty == (0.0,) * 7
+
+
+def test_realtime_scheduling_is_asked_for_and_reported_truthfully():
+    # in a child process: SCHED_FIFO must not leak into this test run
+    code = ("import os, threading, time\n"
+            "from jaxauv.hil import realtime\n"
+            "t = threading.Thread(target=time.sleep, args=(2,)); t.start()\n"
+            "said = realtime.request(5)\n"
+            "fifo = [os.sched_getscheduler(i) == os.SCHED_FIFO for i in (0, t.native_id)]\n"
+            "prio = os.sched_getparam(0).sched_priority\n"
+            "print(said); print(fifo[0], fifo[1], prio)\n")
+    env = {**os.environ, "PYTHONPATH": str(H.ROOT)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    said, policy = out.stdout.strip().splitlines()
+    main_fifo, thread_fifo, prio = policy.split()
+    if said.startswith("SCHED_FIFO"):  # root or CAP_SYS_NICE: every thread, the one started first included
+        assert said.startswith("SCHED_FIFO 5 on ") and int(said.split()[3]) >= 2
+        assert (main_fifo, thread_fifo, prio) == ("True", "True", "5")
+    else:  # refused: the loop goes on at normal priority and says why
+        assert said.startswith("normal priority: SCHED_FIFO was refused")
+        assert (main_fifo, thread_fifo) == ("False", "False")
+
+
+def test_trajectory_log_fsyncs_off_the_loop_thread(tmp_path, monkeypatch):
+    import threading
+
+    from jaxauv.hil import host
+
+    calls = []
+    real = os.fsync
+    monkeypatch.setattr(host.os, "fsync", lambda fd: (calls.append(threading.current_thread().name), real(fd)))
+    log = host.CsvLog(tmp_path / "trajectory.csv")
+    row = host._Row(0.0, np.zeros(6), np.zeros(6), np.zeros(7), np.zeros(5), np.zeros(6))
+    start = time.monotonic()
+    while time.monotonic() - start < 1.3:  # a loop writing a row every 10 ms for 1.3 s
+        log.write(row, np.zeros(len(host.RAW_COLUMNS)))
+        time.sleep(0.01)
+    assert "csv-fsync" in calls and threading.current_thread().name not in calls  # the loop never waits on disk
+    log.close()
+    assert calls[-1] == threading.current_thread().name  # the last rows reach the disk at close
+    assert len((tmp_path / "trajectory.csv").read_text().splitlines()) > 100

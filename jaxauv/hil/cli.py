@@ -23,6 +23,8 @@ def register(sub) -> None:
     s.add_argument("--lockstep", action="store_true",
                    help="one period per SENSORS frame, for an emulated Due started with --lockstep")
     s.add_argument("--upload-gains", action="store_true", help="onboard mode: send the gains before arming")
+    s.add_argument("--realtime", action="store_true", help="run the loop under SCHED_FIFO where permitted (root "
+                                                           "or CAP_SYS_NICE); hil.json's 'scheduling' says which")
     s = sub.add_parser("virtual-due", help="an emulated Due on a pty: the firmware's link and failsafe rules "
                                            "with the simulator as its vehicle")
     s.add_argument("--scenario", help="scenario TOML (default: built-in Table IV set 1)")
@@ -32,6 +34,8 @@ def register(sub) -> None:
     s.add_argument("--reset-delay-s", type=float, default=0.2,
                    help="silence after each open, as the programming port's auto-reset (default 0.2 s)")
     s.add_argument("--max-seconds", type=float, help="exit after this long (default: run until killed)")
+    s.add_argument("--realtime", action="store_true", help="serve under SCHED_FIFO where permitted, as the real "
+                                                           "Due's loop owns its processor")
     s = sub.add_parser("deploy", help="validate gains, upload them to the Due, read them back, optionally save")
     s.add_argument("gains", help="gains JSON")
     s.add_argument("--port", required=True, help="serial port, pyserial URL or 'auto'")
@@ -63,7 +67,8 @@ def cmd_hil(args):
     link = Link(open_port(args.port, args.baud))
     try:
         loop = HostLoop(world, link, mode=args.mode, duration=args.duration, out_dir=args.out,
-                        lockstep=args.lockstep, port_name=args.port, send_gains=args.upload_gains)
+                        lockstep=args.lockstep, port_name=args.port, send_gains=args.upload_gains,
+                        realtime=args.realtime)
         try:
             code = loop.run()
         except RuntimeError as exc:

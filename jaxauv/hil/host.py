@@ -85,12 +85,28 @@ HIL_COLUMNS = [c for c in io.CSV_COLUMNS if c != "wall_force_n"]
 
 
 class CsvLog:
-    """trajectory.csv written a row at a time: flushed every row, fsynced every second."""
+    """trajectory.csv written a row at a time: flushed every row, fsynced every second.
+
+    The fsync runs on a thread of its own: on a busy disk one fsync took
+    hundreds of milliseconds, and in the loop's thread it delayed the next
+    tick past the Due's link timeout.  A killed host loses nothing flushed;
+    a lost machine at most the last second.
+    """
 
     def __init__(self, path):
+        import threading
+
         self.fh = open(path, "w")
         self.fh.write(",".join(HIL_COLUMNS + RAW_COLUMNS) + "\n")
-        self.last_sync = time.monotonic()
+        self.fh.flush()
+        self._done = threading.Event()
+        self._syncer = threading.Thread(target=self._sync_every_second, name="csv-fsync", daemon=True)
+        self._syncer.start()
+
+    def _sync_every_second(self):
+        fd = self.fh.fileno()
+        while not self._done.wait(1.0):
+            os.fsync(fd)  # of what the loop has flushed so far; the GIL is released meanwhile
 
     def write(self, row: _Row, raw):
         table = io.trajectory_table(row)[0][:len(HIL_COLUMNS) - 1]  # wall_force_n is the last column, left out
@@ -99,12 +115,10 @@ class CsvLog:
             raise ValueError("non-finite value in a trajectory row; not written")
         self.fh.write(",".join(f"{x:.9g}" for x in values) + "\n")
         self.fh.flush()
-        now = time.monotonic()
-        if now - self.last_sync >= 1.0:
-            os.fsync(self.fh.fileno())
-            self.last_sync = now
 
     def close(self):
+        self._done.set()
+        self._syncer.join()
         self.fh.flush()
         os.fsync(self.fh.fileno())
         self.fh.close()
@@ -122,7 +136,7 @@ class HostLoop:
     """One run against one Due.  ``run()`` returns the exit status; ``stats`` is hil.json's content."""
 
     def __init__(self, world: World, link: Link, *, mode="tethered", duration=None, out_dir=None,
-                 lockstep=False, status=sys.stderr, port_name="", send_gains=False, stall=None):
+                 lockstep=False, status=sys.stderr, port_name="", send_gains=False, stall=None, realtime=False):
         if mode not in MODES:
             raise io.ConfigError(f"--mode: {mode!r} is not one of {', '.join(MODES)}")
         self.world, self.link, self.mode, self.lockstep = world, link, mode, lockstep
@@ -132,6 +146,8 @@ class HostLoop:
         self.out_dir, self.status_stream, self.port_name = out_dir, status, port_name
         self.send_gains = send_gains
         self.stall = stall  # (tick, seconds): test hook, the loop sleeps there as a stalled controller would
+        self.realtime = realtime
+        self.scheduling = "normal priority"
         self.state = "disarmed"
         self.transitions, self.faults, self.failsafe_events = [], [], []
         self.t0 = time.monotonic()
@@ -276,6 +292,10 @@ class HostLoop:
                 self._upload_gains()
             gc.collect()
             gc.freeze()  # what is alive now is left alone by the collector: no long pause mid-run
+            if self.realtime and not self.lockstep:  # (lockstep has no deadlines to keep)
+                from .realtime import request
+                self.scheduling = request()
+                print(f"hil: {self.scheduling}", file=self.status_stream)
             # the phase of the Due's period: the arrival of a SENSORS frame read as it comes (frames queued
             # while the host was busy carry no timing)
             self._pump(0.0)
@@ -455,6 +475,7 @@ class HostLoop:
         return {
             "mode": self.mode, "port": self.port_name, "lockstep": self.lockstep,
             "period_s": self.period, "periods": len(self.latency), "overruns": self.missed,
+            "scheduling": self.scheduling,
             "missed_deadlines": self.missed,
             "tick_jitter_ms": _stats_ms(self.jitter),
             "controller_latency_ms": _stats_ms(self.latency),

@@ -436,6 +436,9 @@ def run(args) -> int:
     gains = _gains(args.gains, float(np.asarray(scenario.control_period)))
     world = World(vehicle, gains, scenario, seed, where=str(path))
     world.warm_up()
+    if getattr(args, "realtime", False) and not args.lockstep:
+        from .realtime import request
+        print(f"virtual-due: {request()}", file=sys.stderr)
     due = VirtualDue(world, lockstep=args.lockstep, reset_delay=args.reset_delay_s)
     try:
         due.serve(max_seconds=args.max_seconds)
