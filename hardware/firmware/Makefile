@@ -36,9 +36,10 @@ $(BUILD)/m3/jaxauv_mps2.elf: $(BOARD_SRC) m3/mps2_an385.ld $(HEADERS)
 m3: $(BUILD)/m3/jaxauv_mps2.elf
 	$(ARM_SIZE) $<
 
-$(BUILD)/m3/bench.elf: $(CORE) test/golden_params.c m3/bench.c m3/semihost.c m3/startup.c m3/mps2_an385.ld $(HEADERS)
+# the bench's core carries the stage marks of fw_profile.h (3 instructions each, 8 per step)
+$(BUILD)/m3/bench.elf: $(CORE) protocol.c test/golden_params.c m3/bench.c m3/semihost.c m3/startup.c m3/mps2_an385.ld $(HEADERS)
 	@mkdir -p $(dir $@)
-	$(ARM_CC) $(CFLAGS_M3) $(LDFLAGS_M3) -o $@ $(CORE) test/golden_params.c m3/bench.c m3/semihost.c m3/startup.c -lm
+	$(ARM_CC) $(CFLAGS_M3) -DFW_PROFILE $(LDFLAGS_M3) -o $@ $(CORE) protocol.c test/golden_params.c m3/bench.c m3/semihost.c m3/startup.c -lm
 
 m3-bench: $(BUILD)/m3/bench.elf
 	@test -n "$(GOLDEN)" || { echo "make m3-bench GOLDEN=DIR (a jaxauv export-c directory)"; exit 2; }

@@ -1,5 +1,6 @@
 #include "controller.h"
 #include "fw_math.h"
+#include "fw_profile.h"
 
 #define YAW 4
 
@@ -49,6 +50,7 @@ void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, 
             s->command[i] = pout.u[i];
         }
     }
+    FW_MARK(FW_MARK_CTL_PID);
     /* axis_flows_squared: rows picked by the command's sign, summed in Q^2 over the axes in order.
      * JAX forms h plus^2 + (1 - h) minus^2 with h in {0, 1}, which is exactly the picked row, and
      * adding a zero product to the non-negative sum changes nothing: so only the row's non-zero
@@ -63,6 +65,7 @@ void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, 
     }
     float flows_sq[FW_PUMPS];
     for (int j = 0; j < FW_PUMPS; j++) flows_sq[j] = s->q2 * acc[j];
+    FW_MARK(FW_MARK_CTL_TABLE);
     /* mix */
     if (p->mixer) {
         /* XLA divides by a broadcast scalar as a multiply by its reciprocal: so does this */
@@ -71,6 +74,7 @@ void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, 
         float inv_peak = 1.0f / fw_maxf(load_max, 1.0f);
         for (int j = 0; j < FW_PUMPS; j++) flows_sq[j] = flows_sq[j] * inv_peak;
     }
+    FW_MARK(FW_MARK_CTL_MIX);
     for (int j = 0; j < FW_PUMPS; j++) {
         float f = fw_clipf(fw_safe_sqrt(flows_sq[j]), 0.0f, p->max_flow);
         int ok = fw_isfinite(f);

@@ -1,5 +1,6 @@
 #include "estimator.h"
 #include "fw_math.h"
+#include "fw_profile.h"
 
 #define MAD_TO_SIGMA 0x1.7b8bacp+0f /* float32(1.4826) */
 #define TWO_SQRT3 0x1.bb67aep+1f    /* float32(2 sqrt 3) */
@@ -169,6 +170,7 @@ void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out
     float att[3] = {in->attitude[0] + s->attitude0[0], in->attitude[1] + s->attitude0[1],
                     fw_wrap_angle(in->attitude[2] + s->attitude0[2])};
     if (p->attitude_filter) attitude_step(p, s, att, in->rates);
+    FW_MARK(FW_MARK_EST_ATTITUDE);
 
     int due = p->sonar_every <= 1 || (s->tick % p->sonar_every) == 0;
     /* Hampel: in-range, echoed samples enter the window; a spike far from the median is replaced */
@@ -200,17 +202,20 @@ void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out
     }
     uint8_t ok[FW_SONARS];
     for (int j = 0; j < FW_SONARS; j++) ok[j] = s->hampel_accepted[j] && due;
+    FW_MARK(FW_MARK_EST_HAMPEL);
 
     /* one rotation for the triangulation and the acceleration; its roll and pitch are next step's filter input */
     trig_t c = trig(att);
     s->att_sin[0] = c.sf; s->att_cos[0] = c.cf;
     s->att_sin[1] = c.st; s->att_cos[1] = c.ct;
+    FW_MARK(FW_MARK_EST_TRIG);
     float offset[2];
     int valid = due && triangulate(p, s, s->hampel_last, ok, &c, offset);
     if (valid) {
         s->fix[0] = offset[0] - p->bias_correction[0];
         s->fix[1] = offset[1] - p->bias_correction[1];
     }
+    FW_MARK(FW_MARK_EST_TRIANGULATE);
     float estimate[2];
     if (p->estimator == 0) {
         float accel[2];
@@ -220,6 +225,7 @@ void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out
         estimate[0] = s->fix[0];
         estimate[1] = s->fix[1];
     }
+    FW_MARK(FW_MARK_EST_FUSION);
     s->estimate[0] = estimate[0];
     s->estimate[1] = estimate[1];
     out->measurement[0] = in->surge;

@@ -1,5 +1,6 @@
-/* The controller's and the estimator's parameters from a golden-vector file's header: one reader for
- * the replay (host and Cortex-M3) and the instruction bench, so both run what export-c wrote. */
+/* The controller's and the estimator's parameters from a golden-vector file's header, and the inputs of
+ * each recorded tick: one reader for the replay (host and Cortex-M3) and the instruction bench, so both
+ * run what export-c wrote. */
 #include <string.h>
 
 #include "golden_params.h"
@@ -41,4 +42,16 @@ void golden_params(const golden_header_t *h, ctl_params_t *cp, est_params_t *ep)
     memcpy(ep->kalman_r, h->kalman_r, sizeof ep->kalman_r);
     ep->kalman_period = h->kalman_period;
     ep->sonar_every = h->sonar_every;
+}
+
+void golden_inputs(const golden_record_t *r, est_in_t *ein, ctl_in_t *cin)
+{
+    memcpy(ein->attitude, r->raw_attitude, sizeof ein->attitude);
+    memcpy(ein->rates, r->raw_rates, sizeof ein->rates);
+    memcpy(ein->accel, r->raw_accel, sizeof ein->accel);
+    memcpy(ein->ranges, r->raw_ranges, sizeof ein->ranges);
+    for (int j = 0; j < FW_SONARS; j++) ein->echo[j] = (uint8_t)r->raw_echo[j];
+    ein->surge = r->raw_surge;
+    memcpy(cin->setpoint, r->ctl_setpoint, sizeof cin->setpoint);
+    memcpy(cin->measurement, r->ctl_measurement, sizeof cin->measurement);
 }

@@ -111,12 +111,8 @@ int golden_main(void)
         tick_now = k;
         max_abs_now = &max_abs_est;
         est_in_t ein;
-        memcpy(ein.attitude, r.raw_attitude, sizeof ein.attitude);
-        memcpy(ein.rates, r.raw_rates, sizeof ein.rates);
-        memcpy(ein.accel, r.raw_accel, sizeof ein.accel);
-        memcpy(ein.ranges, r.raw_ranges, sizeof ein.ranges);
-        for (int j = 0; j < FW_SONARS; j++) ein.echo[j] = (uint8_t)r.raw_echo[j];
-        ein.surge = r.raw_surge;
+        ctl_in_t cin;
+        golden_inputs(&r, &ein, &cin);
         est_out_t eout;
         est_step(&ep, &es, &ein, &eout);
         int eb = cmp(eout.measurement, r.est_measurement, 5, &est.max_ulp);
@@ -128,9 +124,6 @@ int golden_main(void)
         eb |= cmp(es.hampel_last, r.est_hampel_last, 3, &est.max_ulp);
 
         max_abs_now = &max_abs_ctl;
-        ctl_in_t cin;
-        memcpy(cin.setpoint, r.ctl_setpoint, sizeof cin.setpoint);
-        memcpy(cin.measurement, r.ctl_measurement, sizeof cin.measurement);
         ctl_out_t cout;
         controller_step(&cp, &cs, &cin, &cout);
         int cb = cmp(cout.flows, r.ctl_flows, FW_PUMPS, &ctl.max_ulp);
