@@ -1,7 +1,8 @@
 /* Float32 helpers that do the same operations, in the same order, as jaxauv/_util.py.
  *
  * Constants are hex literals: the float32 values JAX uses, with no decimal round trip.
- * Nothing here calls libm except sqrtf (correctly rounded on both x86 and newlib). */
+ * Nothing here calls libm except sqrtf (correctly rounded on both x86 and newlib), and fw_sqrtf
+ * only for zero, subnormal and non-finite arguments. */
 #ifndef FW_MATH_H
 #define FW_MATH_H
 
@@ -108,8 +109,9 @@ static inline void fw_sincos(float x, float *sin_out, float *cos_out)
     }
 }
 
-/* safe_sqrt: 0 at x <= 0 */
+/* correctly rounded sqrtf (fw_math.c); safe_sqrt: 0 at x <= 0 */
 float fw_sqrtf(float x);
+float fw_sqrtf_libm(float x);
 FW_INLINE float fw_safe_sqrt(float x) { return fw_gt(x, 0.0f) ? fw_sqrtf(x) : 0.0f; }
 
 #endif

@@ -76,8 +76,9 @@ static uint32_t per_call(int which)
         case 1: fw_sincos(x, &a, &b); sink = a; sink = b; break;
         case 2: sink = fw_wrap_angle(x * 20.0f); break;
         case 3: sink = fw_sqrtf(x); break;
-        case 4: sink = x + 1.0001f; break;
-        case 5: sink = x * 1.0001f; break;
+        case 4: sink = fw_sqrtf_libm(x); break;
+        case 5: sink = x + 1.0001f; break;
+        case 6: sink = x * 1.0001f; break;
         default: sink = x / 1.0001f; break;
         }
     }
@@ -211,14 +212,15 @@ int golden_main(void)
     static const int order[FW_MARKS + 2] = {0, 1, 2, 3, 4, 8, 5, 6, 7, 9};
     for (int i = 0; i < FW_MARKS + 2; i++) print_stage(stage_names[order[i]], stage[order[i]], n);
 
-    uint32_t loop = per_call(0), piece[6];
-    for (int i = 1; i < 7; i++) { uint32_t c = per_call(i); piece[i - 1] = c > loop ? c - loop : 0; }
-    static const char *names[6] = {"sincos ", ", wrap_angle ", ", sqrtf ", ", fadd ", ", fmul ", ", fdiv "};
+    uint32_t loop = per_call(0), piece[7];
+    for (int i = 1; i < 8; i++) { uint32_t c = per_call(i); piece[i - 1] = c > loop ? c - loop : 0; }
+    static const char *names[7] = {"sincos ", ", wrap_angle ", ", fw_sqrtf ", ", newlib sqrtf ", ", fadd ", ", fmul ",
+                                   ", fdiv "};
     p = line;
     p = put_s(p, "bench: instructions per call (the loop's ");
     p = put_u(p, loop);
     p = put_s(p, " subtracted): ");
-    for (int i = 0; i < 6; i++) { p = put_s(p, names[i]); p = put_u(p, piece[i]); }
+    for (int i = 0; i < 7; i++) { p = put_s(p, names[i]); p = put_u(p, piece[i]); }
     print_line(line, p);
 
     uint32_t pr[4];

@@ -145,6 +145,20 @@ static void test_math(void)
     CHECK(fw_eq(0.0f, -0.0f) && !fw_lt(-0.0f, 0.0f) && !fw_eq(NAN, NAN) && !fw_lt(NAN, 1.0f));
     CHECK(same_bits(fw_wrap_angle(-0.0f), 0.0f));  /* (-0 - (-0) k 2 pi) is +0, as in JAX */
     CHECK(fw_wrap_angle(7.0f) > 0.71f && fw_wrap_angle(7.0f) < 0.72f && fw_wrap_angle(-3.2f) > 3.0f);
+    /* fw_sqrtf: every float in [1, 4) (each mantissa, both exponent parities), each exponent on a
+     * spread of mantissas, and the library's cases */
+    uint32_t bad_sqrt = 0;
+    for (uint32_t u = 0x3f800000u; u < 0x40800000u; u++)
+        bad_sqrt += !same_bits(fw_sqrtf(fw_from_bits(u)), sqrtf(fw_from_bits(u)));
+    for (uint32_t e = 0; e < 256u; e++)
+        for (uint32_t k = 0; k < 4096u; k++) {
+            uint32_t u = (e << 23) | ((k * 2053u) & 0x7fffffu) | (k == 4095u ? 0x7fffffu : 0u);
+            float y = fw_from_bits(u), z = fw_from_bits(u | 0x80000000u);
+            bad_sqrt += !same_bits(fw_sqrtf(y), sqrtf(y)) + !same_bits(fw_sqrtf(z), sqrtf(z));
+        }
+    CHECK(bad_sqrt == 0);
+    CHECK(same_bits(fw_sqrtf(-0.0f), -0.0f) && same_bits(fw_sqrtf(0.0f), 0.0f) && fw_sqrtf(1.0f / 0.0f) > 1e38f);
+    CHECK(same_bits(fw_sqrtf(0x1.fffffep+127f), sqrtf(0x1.fffffep+127f)) && same_bits(fw_sqrtf(0x1p-126f), 0x1p-63f));
     float s, c;
     fw_sincos(2.0f, &s, &c);
     CHECK(fabsf(s - sinf(2.0f)) < 2e-7f && fabsf(c - cosf(2.0f)) < 2e-7f);
