@@ -22,6 +22,7 @@ void controller_refresh(const ctl_params_t *p, ctl_state_t *s)
         for (int j = 0; j < FW_PUMPS; j++) s->table_sq[r][j] = p->table[r][j] * p->table[r][j];
     s->q2 = p->max_flow * p->max_flow;
     s->inv_q2 = 1.0f / s->q2;
+    s->finite_q2 = fw_isfinite(s->q2) && fw_isfinite(s->inv_q2);
 }
 
 void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, ctl_out_t *out)
@@ -63,16 +64,25 @@ void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, 
         for (int j = 0; j < FW_PUMPS; j++)
             if (fw_bits(row[j]) << 1) acc[j] = acc[j] + weight * row[j];
     }
+    /* a pump no row drives has acc = +0, and +0 times a finite positive constant is +0: skipped */
+    int zero[FW_PUMPS];
     float flows_sq[FW_PUMPS];
-    for (int j = 0; j < FW_PUMPS; j++) flows_sq[j] = s->q2 * acc[j];
+    for (int j = 0; j < FW_PUMPS; j++) {
+        zero[j] = fw_bits(acc[j]) == 0 && s->finite_q2;
+        flows_sq[j] = zero[j] ? 0.0f : s->q2 * acc[j];
+    }
     FW_MARK(FW_MARK_CTL_TABLE);
     /* mix */
     if (p->mixer) {
         /* XLA divides by a broadcast scalar as a multiply by its reciprocal: so does this */
-        float load_max = flows_sq[0] * s->inv_q2;
-        for (int j = 1; j < FW_PUMPS; j++) load_max = fw_maxf(load_max, flows_sq[j] * s->inv_q2);
-        float inv_peak = 1.0f / fw_maxf(load_max, 1.0f);
-        for (int j = 0; j < FW_PUMPS; j++) flows_sq[j] = flows_sq[j] * inv_peak;
+        float load_max = zero[0] ? 0.0f : flows_sq[0] * s->inv_q2;
+        for (int j = 1; j < FW_PUMPS; j++) load_max = fw_maxf(load_max, zero[j] ? 0.0f : flows_sq[j] * s->inv_q2);
+        /* within the limit the peak is 1, its reciprocal 1, and x 1 = x for every non-NaN x (a NaN
+         * flow ends as 0 either way): only an overload costs the division and the seven products */
+        if (!fw_le(load_max, 1.0f)) {
+            float inv_peak = 1.0f / fw_maxf(load_max, 1.0f);
+            for (int j = 0; j < FW_PUMPS; j++) flows_sq[j] = flows_sq[j] * inv_peak;
+        }
     }
     FW_MARK(FW_MARK_CTL_MIX);
     for (int j = 0; j < FW_PUMPS; j++) {

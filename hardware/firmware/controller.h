@@ -24,6 +24,7 @@ typedef struct {
     /* derived from the parameters by controller_init (soft float is dear on the M3) */
     float table_sq[FW_ROWS][FW_PUMPS]; /* squared flow ratios */
     float q2, inv_q2;                  /* Q_max^2 and its reciprocal */
+    uint8_t finite_q2;                 /* both finite: then they turn +0 into +0 */
 } ctl_state_t;
 
 typedef struct {

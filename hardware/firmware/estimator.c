@@ -73,6 +73,7 @@ void est_refresh(const est_params_t *p, est_state_t *s)
         s->k_q2[i] = q2 * (T * T) / 2.0f;
         s->k_qt[i] = q2 * T;
     }
+    s->hampel_k = p->hampel_n_sigma * MAD_TO_SIGMA;
 }
 
 /* median of 7 values >= +0 (window ranges pass the gate, deviations are absolute values).
@@ -111,13 +112,15 @@ static void attitude_step(const est_params_t *p, est_state_t *s, float att[3], c
 static int triangulate(const est_params_t *p, const est_state_t *s, const float ranges[FW_SONARS],
                        const uint8_t ok[FW_SONARS], const trig_t *c, float offset[2])
 {
-    int all_ok = 1;
-    float py[FW_SONARS], pz[FW_SONARS];
+    /* a fix needs all three beams: without one the caller keeps the previous fix, and nothing else
+     * reads the triangle (JAX forms it with a stand-in range of 1 m, and discards it) */
     for (int j = 0; j < FW_SONARS; j++) {
         float x = ranges[j];
-        int beam_ok = fw_isfinite(x) && fw_ge(x, p->min_range) && fw_le(x, p->max_range) && ok[j];
-        all_ok &= beam_ok;
-        float r = beam_ok ? x : 1.0f;
+        if (!(fw_isfinite(x) && fw_ge(x, p->min_range) && fw_le(x, p->max_range) && ok[j])) return 0;
+    }
+    float py[FW_SONARS], pz[FW_SONARS];
+    for (int j = 0; j < FW_SONARS; j++) {
+        float r = ranges[j];
         float by = p->mounts[3 * j + 1] + r * s->beam_cos[j];
         float bz = p->mounts[3 * j + 2] + r * (-s->beam_sin[j]);
         body_to_earth_yz(c, p->mounts[3 * j], by, bz, &py[j], &pz[j]);
@@ -128,8 +131,7 @@ static int triangulate(const est_params_t *p, const est_state_t *s, const float 
     float sides2 = ((b0 * b0 + b1 * b1) + (c0 * c0 + c1 * c1)) + (d0 * d0 + d1 * d1);
     float cross = b0 * c1 - b1 * c0;
     float quality = TWO_SQRT3 * fw_absf(cross) / (fw_gt(sides2, 0.0f) ? sides2 : 1.0f);
-    int valid = all_ok && fw_ge(quality, p->min_quality);
-    if (!valid) return 0; /* the caller keeps the previous fix */
+    if (!fw_ge(quality, p->min_quality)) return 0;
     float l1 = (c0 * (c0 - b0) + c1 * (c1 - b1)) / (2.0f * cross);
     float cy = (py[0] + 0.5f * b0) + l1 * (-b1);
     float cz = (pz[0] + 0.5f * b1) + l1 * b0;
@@ -138,21 +140,45 @@ static int triangulate(const est_params_t *p, const est_state_t *s, const float 
     return 1;
 }
 
+/* |x| < 2^127: x + x is exact and finite, and 0.5 (x + x) is x (zeros and subnormals too) */
+static inline int fw_doubles_exactly(float x) { return (fw_bits(x) & 0x7f800000u) < 0x7f000000u; }
+
+/* Without a fix JAX still computes x + 0 (z - x0) and P - 0 P: exactly x and P when z - x0 is finite
+ * (so the +0 gain times it is a zero) and each entry is finite and not a zero (v - (+-0) = v, where
+ * for v = -0 it could be +0).  |z|, |x0| < 2^126 keeps z - x0 finite. */
+static inline int fw_nonzero_finite(float v) { return (fw_bits(v) << 1) != 0 && fw_isfinite(v); }
+static inline int kalman_hold_exact(const float x[2], float (*P)[2], float z)
+{
+    return (fw_bits(z) & 0x7f800000u) < 0x7e800000u && (fw_bits(x[0]) & 0x7f800000u) < 0x7e800000u
+        && fw_nonzero_finite(x[0]) && fw_nonzero_finite(x[1]) && fw_nonzero_finite(P[0][0])
+        && fw_nonzero_finite(P[0][1]) && fw_nonzero_finite(P[1][0]) && fw_nonzero_finite(P[1][1]);
+}
+
 static void kalman_step(const est_params_t *p, est_state_t *s, const float z[2], const float a[2], int ok,
                         float position[2])
 {
     for (int i = 0; i < 2; i++) {
         float *x = s->kalman_mean[i];
         float (*P)[2] = s->kalman_cov[i];
-        /* XLA divides by a broadcast denominator as a multiply by its reciprocal: so does this */
-        float inv = 1.0f / (P[0][0] + s->k_r2[i]);
-        float g0 = ok ? P[0][0] * inv : 0.0f;
-        float g1 = ok ? P[1][0] * inv : 0.0f;
-        float innov = z[i] - x[0];
-        float xp = x[0] + g0 * innov, xv = x[1] + g1 * innov;
-        float n00 = P[0][0] - g0 * P[0][0], n01 = P[0][1] - g0 * P[0][1];
-        float n10 = P[1][0] - g1 * P[0][0], n11 = P[1][1] - g1 * P[0][1];
-        float p00 = 0.5f * (n00 + n00), p01 = 0.5f * (n01 + n10), p11 = 0.5f * (n11 + n11);
+        float xp, xv, n00, n01, n10, n11;
+        if (!ok && kalman_hold_exact(x, P, z[i])) {
+            /* no fix: the gain is +0, and v - (+0) w is v for these v, w (see kalman_hold_exact) */
+            xp = x[0]; xv = x[1];
+            n00 = P[0][0]; n01 = P[0][1]; n10 = P[1][0]; n11 = P[1][1];
+        } else {
+            /* XLA divides by a broadcast denominator as a multiply by its reciprocal: so does this
+             * (without a fix the gain is +0 and the reciprocal unused) */
+            float inv = ok ? 1.0f / (P[0][0] + s->k_r2[i]) : 0.0f;
+            float g0 = ok ? P[0][0] * inv : 0.0f;
+            float g1 = ok ? P[1][0] * inv : 0.0f;
+            float innov = z[i] - x[0];
+            xp = x[0] + g0 * innov; xv = x[1] + g1 * innov;
+            n00 = P[0][0] - g0 * P[0][0]; n01 = P[0][1] - g0 * P[0][1];
+            n10 = P[1][0] - g1 * P[0][0]; n11 = P[1][1] - g1 * P[0][1];
+        }
+        /* the symmetrising 0.5 (n + n) of a diagonal entry is n itself below 2^127 (no overflow) */
+        float p00 = fw_doubles_exactly(n00) ? n00 : 0.5f * (n00 + n00), p01 = 0.5f * (n01 + n10);
+        float p11 = fw_doubles_exactly(n11) ? n11 : 0.5f * (n11 + n11);
         position[i] = xp;
         float T = p->kalman_period;
         x[0] = (xp + T * xv) + s->k_htt[i] * a[i];
@@ -186,11 +212,18 @@ void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out
             col[w] = ok ? shifted : s->hampel_values[w][j];
             values[w][j] = col[w];
         }
-        float med = median7(col);
-        for (int w = 0; w < FW_HAMPEL_WINDOW; w++) dev[w] = fw_absf(col[w] - med);
-        float mad = median7(dev);
-        float threshold = fw_maxf(p->hampel_n_sigma * MAD_TO_SIGMA * mad, p->hampel_floor);
-        accepted[j] = ok && fw_le(fw_absf(x - med), threshold);
+        /* a sample that is not ok is not accepted whatever the window says: its medians are not needed */
+        accepted[j] = 0;
+        if (ok) {
+            float med = median7(col);
+            /* x - x is +0 for a finite x: the window's repeats of the median (whole millimetres repeat) */
+            int finite = fw_isfinite(med);
+            for (int w = 0; w < FW_HAMPEL_WINDOW; w++)
+                dev[w] = finite && fw_bits(col[w]) == fw_bits(med) ? 0.0f : fw_absf(col[w] - med);
+            float mad = median7(dev);
+            float threshold = fw_maxf(s->hampel_k * mad, p->hampel_floor); /* (n_sigma 1.4826) mad */
+            accepted[j] = (uint8_t)fw_le(fw_absf(x - med), threshold);
+        }
         last[j] = accepted[j] ? x : s->hampel_last[j];
     }
     if (due) {

@@ -49,6 +49,7 @@ typedef struct {
     /* the Kalman filter's parameter-only terms, per axis: r^2, 2 T, T T, (0.5 T) T, q^2 T^3 / 3,
      * q^2 T^2 / 2, q^2 T (grouped as kalman_step groups them) */
     float k_r2[2], k_2t[2], k_tt[2], k_htt[2], k_q3[2], k_q2[2], k_qt[2];
+    float hampel_k; /* n_sigma 1.4826, the spike filter's threshold per unit MAD */
 } est_state_t;
 
 /* what est_init starts from: the declared start */
