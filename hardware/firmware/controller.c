@@ -61,8 +61,13 @@ void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, 
         float c = s->command[i];
         const float *row = s->table_sq[fw_gt(c, 0.0f) ? 2 * i : 2 * i + 1];
         float weight = p->actuation ? fw_absf(c) : c * c;
-        for (int j = 0; j < FW_PUMPS; j++)
-            if (fw_bits(row[j]) << 1) acc[j] = acc[j] + weight * row[j];
+        int exact = !fw_isnan(weight);
+        for (int j = 0; j < FW_PUMPS; j++) {
+            if (!(fw_bits(row[j]) << 1)) continue;
+            /* w 1 = w, and +0 + v = v for the v >= +0 this adds (a NaN weight takes the long way) */
+            float v = exact && fw_bits(row[j]) == 0x3f800000u ? weight : weight * row[j];
+            acc[j] = exact && fw_bits(acc[j]) == 0 ? v : acc[j] + v;
+        }
     }
     /* a pump no row drives has acc = +0, and +0 times a finite positive constant is +0: skipped */
     int zero[FW_PUMPS];

@@ -74,6 +74,8 @@ void est_refresh(const est_params_t *p, est_state_t *s)
         s->k_qt[i] = q2 * T;
     }
     s->hampel_k = p->hampel_n_sigma * MAD_TO_SIGMA;
+    s->kalman_axes_alike = fw_bits(s->k_r2[0]) == fw_bits(s->k_r2[1]) && fw_bits(s->k_q3[0]) == fw_bits(s->k_q3[1])
+                           && fw_bits(s->k_q2[0]) == fw_bits(s->k_q2[1]) && fw_bits(s->k_qt[0]) == fw_bits(s->k_qt[1]);
 }
 
 /* median of 7 values >= +0 (window ranges pass the gate, deviations are absolute values).
@@ -123,7 +125,15 @@ static int triangulate(const est_params_t *p, const est_state_t *s, const float 
         float r = ranges[j];
         float by = p->mounts[3 * j + 1] + r * s->beam_cos[j];
         float bz = p->mounts[3 * j + 2] + r * (-s->beam_sin[j]);
-        body_to_earth_yz(c, p->mounts[3 * j], by, bz, &py[j], &pz[j]);
+        float mx = p->mounts[3 * j];
+        if ((fw_bits(mx) << 1) == 0 && fw_isfinite(c->y0) && fw_isfinite(c->z0)) {
+            /* a beam at x = 0: r0 0 is a zero, and +-0 + v = v for v != 0 */
+            float vy = c->y1 * by, vz = c->z1 * by;
+            py[j] = (fw_bits(vy) << 1) ? vy + c->y2 * bz : (c->y0 * mx + vy) + c->y2 * bz;
+            pz[j] = (fw_bits(vz) << 1) ? vz + c->z2 * bz : (c->z0 * mx + vz) + c->z2 * bz;
+        } else {
+            body_to_earth_yz(c, mx, by, bz, &py[j], &pz[j]);
+        }
     }
     float b0 = py[1] - py[0], b1 = pz[1] - pz[0];
     float c0 = py[2] - py[0], c1 = pz[2] - pz[0];
@@ -143,50 +153,70 @@ static int triangulate(const est_params_t *p, const est_state_t *s, const float 
 /* |x| < 2^127: x + x is exact and finite, and 0.5 (x + x) is x (zeros and subnormals too) */
 static inline int fw_doubles_exactly(float x) { return (fw_bits(x) & 0x7f800000u) < 0x7f000000u; }
 
-/* Without a fix JAX still computes x + 0 (z - x0) and P - 0 P: exactly x and P when z - x0 is finite
- * (so the +0 gain times it is a zero) and each entry is finite and not a zero (v - (+-0) = v, where
- * for v = -0 it could be +0).  |z|, |x0| < 2^126 keeps z - x0 finite. */
+/* Without a fix JAX still computes x + 0 (z - x0) and P - 0 P, and v - (+-0) = v for a finite v that
+ * is not a zero (for v = -0 it could be +0): the hold is exact for such entries.  |z|, |x0| < 2^126
+ * keeps z - x0 finite, so the +0 gain times it is a zero. */
 static inline int fw_nonzero_finite(float v) { return (fw_bits(v) << 1) != 0 && fw_isfinite(v); }
-static inline int kalman_hold_exact(const float x[2], float (*P)[2], float z)
+static inline int fw_below_2_126(float v) { return (fw_bits(v) & 0x7f800000u) < 0x7e800000u; }
+
+/* one axis's gain and next prior covariance: a function of its covariance, the fix's validity and the
+ * parameters only, so an axis with the same bits as the other takes the other's result */
+typedef struct { float g0, g1, P[2][2]; } kalman_cov_t;
+
+static void kalman_cov(const est_params_t *p, const est_state_t *s, int i, int ok, kalman_cov_t *o)
 {
-    return (fw_bits(z) & 0x7f800000u) < 0x7e800000u && (fw_bits(x[0]) & 0x7f800000u) < 0x7e800000u
-        && fw_nonzero_finite(x[0]) && fw_nonzero_finite(x[1]) && fw_nonzero_finite(P[0][0])
-        && fw_nonzero_finite(P[0][1]) && fw_nonzero_finite(P[1][0]) && fw_nonzero_finite(P[1][1]);
+    const float (*P)[2] = s->kalman_cov[i];
+    float n00, n01, n10, n11;
+    o->g0 = o->g1 = 0.0f;
+    if (!ok && fw_nonzero_finite(P[0][0]) && fw_nonzero_finite(P[0][1]) && fw_nonzero_finite(P[1][0])
+        && fw_nonzero_finite(P[1][1])) {
+        n00 = P[0][0]; n01 = P[0][1]; n10 = P[1][0]; n11 = P[1][1];
+    } else {
+        /* XLA divides by a broadcast denominator as a multiply by its reciprocal: so does this
+         * (without a fix the gain is +0 and the reciprocal unused) */
+        if (ok) {
+            float inv = 1.0f / (P[0][0] + s->k_r2[i]);
+            o->g0 = P[0][0] * inv;
+            o->g1 = P[1][0] * inv;
+        }
+        n00 = P[0][0] - o->g0 * P[0][0]; n01 = P[0][1] - o->g0 * P[0][1];
+        n10 = P[1][0] - o->g1 * P[0][0]; n11 = P[1][1] - o->g1 * P[0][1];
+    }
+    /* the symmetrising 0.5 (n + n) of a diagonal entry is n itself below 2^127 (no overflow) */
+    float p00 = fw_doubles_exactly(n00) ? n00 : 0.5f * (n00 + n00), p01 = 0.5f * (n01 + n10);
+    float p11 = fw_doubles_exactly(n11) ? n11 : 0.5f * (n11 + n11);
+    float T = p->kalman_period;
+    o->P[0][0] = ((p00 + s->k_2t[i] * p01) + s->k_tt[i] * p11) + s->k_q3[i];
+    o->P[0][1] = (p01 + T * p11) + s->k_q2[i];
+    o->P[1][0] = o->P[0][1];
+    o->P[1][1] = p11 + s->k_qt[i];
 }
 
 static void kalman_step(const est_params_t *p, est_state_t *s, const float z[2], const float a[2], int ok,
                         float position[2])
 {
+    kalman_cov_t cov[2];
+    kalman_cov(p, s, 0, ok, &cov[0]);
+    /* sway and heave usually share their noise parameters and start, so their covariances stay equal */
+    if (s->kalman_axes_alike && memcmp(s->kalman_cov[0], s->kalman_cov[1], sizeof s->kalman_cov[0]) == 0)
+        cov[1] = cov[0];
+    else
+        kalman_cov(p, s, 1, ok, &cov[1]);
     for (int i = 0; i < 2; i++) {
         float *x = s->kalman_mean[i];
-        float (*P)[2] = s->kalman_cov[i];
-        float xp, xv, n00, n01, n10, n11;
-        if (!ok && kalman_hold_exact(x, P, z[i])) {
-            /* no fix: the gain is +0, and v - (+0) w is v for these v, w (see kalman_hold_exact) */
+        float xp, xv;
+        if (!ok && fw_below_2_126(z[i]) && fw_below_2_126(x[0]) && fw_nonzero_finite(x[0])
+            && fw_nonzero_finite(x[1])) {
             xp = x[0]; xv = x[1];
-            n00 = P[0][0]; n01 = P[0][1]; n10 = P[1][0]; n11 = P[1][1];
         } else {
-            /* XLA divides by a broadcast denominator as a multiply by its reciprocal: so does this
-             * (without a fix the gain is +0 and the reciprocal unused) */
-            float inv = ok ? 1.0f / (P[0][0] + s->k_r2[i]) : 0.0f;
-            float g0 = ok ? P[0][0] * inv : 0.0f;
-            float g1 = ok ? P[1][0] * inv : 0.0f;
             float innov = z[i] - x[0];
-            xp = x[0] + g0 * innov; xv = x[1] + g1 * innov;
-            n00 = P[0][0] - g0 * P[0][0]; n01 = P[0][1] - g0 * P[0][1];
-            n10 = P[1][0] - g1 * P[0][0]; n11 = P[1][1] - g1 * P[0][1];
+            xp = x[0] + cov[i].g0 * innov; xv = x[1] + cov[i].g1 * innov;
         }
-        /* the symmetrising 0.5 (n + n) of a diagonal entry is n itself below 2^127 (no overflow) */
-        float p00 = fw_doubles_exactly(n00) ? n00 : 0.5f * (n00 + n00), p01 = 0.5f * (n01 + n10);
-        float p11 = fw_doubles_exactly(n11) ? n11 : 0.5f * (n11 + n11);
         position[i] = xp;
         float T = p->kalman_period;
         x[0] = (xp + T * xv) + s->k_htt[i] * a[i];
         x[1] = xv + T * a[i];
-        P[0][0] = ((p00 + s->k_2t[i] * p01) + s->k_tt[i] * p11) + s->k_q3[i];
-        P[0][1] = (p01 + T * p11) + s->k_q2[i];
-        P[1][0] = P[0][1];
-        P[1][1] = p11 + s->k_qt[i];
+        memcpy(s->kalman_cov[i], cov[i].P, sizeof cov[i].P);
     }
 }
 

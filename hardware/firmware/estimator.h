@@ -50,6 +50,7 @@ typedef struct {
      * q^2 T^2 / 2, q^2 T (grouped as kalman_step groups them) */
     float k_r2[2], k_2t[2], k_tt[2], k_htt[2], k_q3[2], k_q2[2], k_qt[2];
     float hampel_k; /* n_sigma 1.4826, the spike filter's threshold per unit MAD */
+    uint8_t kalman_axes_alike; /* both axes' Kalman parameter terms have the same bits */
 } est_state_t;
 
 /* what est_init starts from: the declared start */

@@ -30,16 +30,19 @@ void pid_step(const pid_params_t *p, pid_state_t *s, const pid_in_t *in, pid_out
                             : (p->P[i] * e + s->integrator[i]) + d_path;
         float limit = p->output_limit[i];
         out->u[i] = fw_clipf(raw, -limit, limit);
-        float integrand = s->its[i] * e;
-        if (p->anti_windup) {
-            int saturated = fw_gt(fw_absf(raw), limit);
-            /* in the ideal form the integrator feeds the output through P */
-            float push = p->form ? integrand * p->P[i] : integrand;
-            if (saturated && fw_eq(fw_signf(push), fw_signf(raw))) integrand = 0.0f;
-        }
         float filter = s->filter[i] + s->nts[i] * diff;
         if (p->angular[i]) filter = fw_wrap_angle(filter);
         s->filter[i] = filter;
-        s->integrator[i] = s->integrator[i] + integrand;
+        /* I = 0: the integrand is a zero (the error is finite) and x + (+-0) = x for a finite x that
+         * is not -0, whatever the anti-windup makes of that zero */
+        float xi = s->integrator[i];
+        if ((fw_bits(s->its[i]) << 1) == 0 && fw_isfinite(xi) && fw_bits(xi) != 0x80000000u) continue;
+        float integrand = s->its[i] * e;
+        if (p->anti_windup && fw_gt(fw_absf(raw), limit)) {
+            /* saturated; in the ideal form the integrator feeds the output through P */
+            float push = p->form ? integrand * p->P[i] : integrand;
+            if (fw_eq(fw_signf(push), fw_signf(raw))) integrand = 0.0f;
+        }
+        s->integrator[i] = xi + integrand;
     }
 }
