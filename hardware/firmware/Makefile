@@ -15,7 +15,9 @@ FPFLAGS = -ffp-contract=off -fno-math-errno -fno-fast-math
 INC = -I$(GAINS_DIR) -I. -Iinclude -Itest
 CFLAGS_HOST = $(WARN) $(FPFLAGS) -O2 $(INC)
 M3_FLAGS = -mcpu=cortex-m3 -mthumb -mfloat-abi=soft
-CFLAGS_M3 = $(WARN) $(FPFLAGS) $(M3_FLAGS) -Os -ffunction-sections -fdata-sections -ffreestanding \
+# -O2 (not -Os): 2 % fewer instructions per control step for 5 KB more flash (make m3-bench, make m3)
+M3_OPT ?= -O2
+CFLAGS_M3 = $(WARN) $(FPFLAGS) $(M3_FLAGS) $(M3_OPT) -ffunction-sections -fdata-sections -ffreestanding \
             $(INC) -Im3
 LDFLAGS_M3 = $(M3_FLAGS) -nostartfiles -specs=nano.specs -specs=nosys.specs -Wl,--gc-sections -Tm3/mps2_an385.ld
 

@@ -30,6 +30,8 @@ void proto_init(const proto_params_t *p, proto_state_t *s);
 /* feed one received byte; returns 1 (and fills *frame) when it completes a valid frame */
 int proto_step(const proto_params_t *p, proto_state_t *s, const uint8_t *byte, proto_frame_t *frame);
 /* one whole encoded frame with its delimiter into out (JAXAUV_MAX_ENCODED bytes); returns its length */
+/* CRC-16/MCRF4XX of data, continuing from crc (the same as jaxauv_crc16) */
+uint16_t proto_crc16(uint16_t crc, const uint8_t *data, size_t n);
 size_t proto_encode(uint8_t msg_id, uint16_t seq, const uint8_t *payload, uint8_t len, uint8_t *out);
 
 #endif

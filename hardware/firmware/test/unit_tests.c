@@ -95,6 +95,15 @@ static void test_gains_store(void)
 
 static void test_framing(void)
 {
+    /* the table CRC is the generated header's recurrence, on the check string and on random data */
+    CHECK(proto_crc16(0xFFFFu, (const uint8_t *)"123456789", 9) == 0x6F91u);
+    uint8_t bytes[300];
+    srand(7);
+    for (size_t i = 0; i < sizeof bytes; i++) bytes[i] = (uint8_t)rand();
+    int bad_crc = 0;
+    for (size_t n = 0; n <= sizeof bytes; n += 13)
+        bad_crc += proto_crc16((uint16_t)n, bytes, n) != jaxauv_crc16((uint16_t)n, bytes, (uint32_t)n);
+    CHECK(bad_crc == 0);
     proto_params_t pp = {JAXAUV_PROTOCOL_VERSION};
     proto_state_t rx;
     proto_init(&pp, &rx);
