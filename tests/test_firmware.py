@@ -217,15 +217,27 @@ def test_m3_golden_under_qemu(goldens, build_dir, which):
 
 
 def test_m3_instructions_per_step(golden, build_dir):
-    """Instructions per estimator + controller step on the M3 (QEMU -icount); a regression bound, printed."""
+    """Instructions per estimator + controller step on the M3 (QEMU -icount, deterministic): the stages
+    partition the step, fw_sqrtf beats newlib's, and regression bounds just above the measured figures
+    (20.4k mean, 22.3k worst at -O2).  The issue's 16.8k (200 us at 84 MHz) is not reached: soft float."""
     need("make", "arm-none-eabi-gcc", "qemu-system-arm")
     r = make(f"BUILD={build_dir}", "m3-bench", f"GOLDEN={golden}")
     m = re.search(r"estimator (\d+)/(\d+), controller (\d+)/(\d+), both (\d+)/(\d+)", r.stdout)
     assert m, r.stdout + r.stderr
     est, _, ctl, _, both, worst = (int(x) for x in m.groups())
     print(r.stdout.strip(), f"-> {both / 84:.0f} us at 84 MHz and 1 cycle per instruction")
-    assert est > 2000 and ctl > 2000 and abs(both - est - ctl) <= 40
-    assert worst < 30000  # 26k measured: a regression bound
+    stages = {k: int(v) for k, v in re.findall(r"bench: stage (.+?): (\d+) instructions per step", r.stdout)}
+    assert len(stages) == 10 and min(stages.values()) > 0
+    est_stages = sum(v for k, v in stages.items() if k.startswith("estimator"))
+    # each printed mean is floored from the same SysTick counts that make the totals
+    assert abs(est_stages - est) <= 6 and abs(sum(stages.values()) - both) <= 10
+    assert abs(both - est - ctl) <= 2
+    calls = dict(re.findall(r"(fw_sqrtf|newlib sqrtf|sincos|fmul) (\d+)", r.stdout))
+    assert 0 < 3 * int(calls["fw_sqrtf"]) < int(calls["newlib sqrtf"])
+    proto = [int(x) for x in re.search(r"SENSORS encode (\d+), decode (\d+); COMMAND encode (\d+), decode (\d+)",
+                                       r.stdout).groups()]
+    assert all(200 < x < 4000 for x in proto)
+    assert both <= 21000 and worst <= 23000  # regression bounds
 
 
 def test_m3_link_and_gains_under_qemu(tmp_path):

@@ -86,8 +86,9 @@ static uint32_t per_call(int which)
 }
 
 /* mean instructions to encode (pack + frame) and to decode (byte by byte through the receiver, then
- * unpack) one SENSORS and one COMMAND frame, over 64 of each */
-static void bench_protocol(uint32_t out[4])
+ * unpack and check) one SENSORS and one COMMAND frame, and to encode one ACTUATORS frame (the
+ * onboard tick's answer), over 64 of each */
+static void bench_protocol(uint32_t out[5])
 {
     static const proto_params_t pp = {JAXAUV_PROTOCOL_VERSION};
     proto_state_t rx;
@@ -95,7 +96,7 @@ static void bench_protocol(uint32_t out[4])
     uint8_t payload[JAXAUV_MAX_PAYLOAD], frame[JAXAUV_MAX_ENCODED];
     proto_frame_t f;
     size_t n = 0;
-    uint32_t enc_s = 0, dec_s = 0, enc_c = 0, dec_c = 0;
+    uint32_t enc_s = 0, dec_s = 0, enc_c = 0, dec_c = 0, enc_a = 0;
     for (int k = 0; k < 64; k++) {
         jaxauv_sensors_t s;
         memset(&s, 0, sizeof s);
@@ -133,11 +134,22 @@ static void bench_protocol(uint32_t out[4])
         got &= jaxauv_command_valid(&c);
         dec_c += counts(t0);
         if (!got) gv_exit(3);
+
+        jaxauv_actuators_t a;
+        memset(&a, 0, sizeof a);
+        a.armed = 1;
+        for (int j = 0; j < 7; j++) a.duty[j] = c.duty[j];
+        for (int i = 0; i < 5; i++) a.measurement[i] = s.attitude_rad[i % 3];
+        t0 = SYST_CVR;
+        jaxauv_actuators_pack(&a, payload);
+        n = proto_encode(JAXAUV_MSG_ACTUATORS_ID, (uint16_t)k, payload, JAXAUV_MSG_ACTUATORS_LEN, frame);
+        enc_a += counts(t0);
     }
     out[0] = enc_s * INSNS_PER_COUNT / 64u;
     out[1] = dec_s * INSNS_PER_COUNT / 64u;
     out[2] = enc_c * INSNS_PER_COUNT / 64u;
     out[3] = dec_c * INSNS_PER_COUNT / 64u;
+    out[4] = enc_a * INSNS_PER_COUNT / 64u;
 }
 
 int golden_main(void)
@@ -223,13 +235,20 @@ int golden_main(void)
     for (int i = 0; i < 7; i++) { p = put_s(p, names[i]); p = put_u(p, piece[i]); }
     print_line(line, p);
 
-    uint32_t pr[4];
+    uint32_t pr[5];
     bench_protocol(pr);
     p = line;
     p = put_s(p, "bench: protocol instructions per frame: SENSORS encode "); p = put_u(p, pr[0]);
     p = put_s(p, ", decode "); p = put_u(p, pr[1]);
     p = put_s(p, "; COMMAND encode "); p = put_u(p, pr[2]);
     p = put_s(p, ", decode "); p = put_u(p, pr[3]);
+    p = put_s(p, "; ACTUATORS encode "); p = put_u(p, pr[4]);
+    print_line(line, p);
+    /* the Due's period on its own sensors: SENSORS out (the log), estimator, controller, ACTUATORS out */
+    p = line;
+    p = put_s(p, "bench: full onboard tick mean: ");
+    p = put_u(p, pr[0] + (uint32_t)((sum_e + sum_c) * INSNS_PER_COUNT / n) + pr[4]);
+    p = put_s(p, " instructions (SENSORS encode + estimator + controller + ACTUATORS encode)");
     print_line(line, p);
     gv_exit(0);
     return 0;
