@@ -80,7 +80,7 @@ m3-golden: $(BUILD)/m3/golden.elf
 ARDUINO_SRC = arduino/jaxauv_due/src
 arduino-src:
 	@mkdir -p $(ARDUINO_SRC)
-	cp $(APP_SRC) fw_math.h pid.h controller.h estimator.h failsafe.h gains_store.h protocol.h hal.h app.h \
+	cp $(APP_SRC) fw_math.h fw_profile.h pid.h controller.h estimator.h failsafe.h gains_store.h protocol.h hal.h app.h \
 	    include/jaxauv_protocol.h $(GAINS_DIR)/jaxauv_gains.h $(ARDUINO_SRC)/
 
 clean:
