@@ -15,7 +15,7 @@ FPFLAGS = -ffp-contract=off -fno-math-errno -fno-fast-math
 INC = -I$(GAINS_DIR) -I. -Iinclude -Itest
 CFLAGS_HOST = $(WARN) $(FPFLAGS) -O2 $(INC)
 M3_FLAGS = -mcpu=cortex-m3 -mthumb -mfloat-abi=soft
-# -O2 (not -Os): 2 % fewer instructions per control step for 5 KB more flash (make m3-bench, make m3)
+# -O2 (not -Os): 2 % fewer instructions per control step for 4.4 KB more flash (make m3-bench, make m3)
 M3_OPT ?= -O2
 CFLAGS_M3 = $(WARN) $(FPFLAGS) $(M3_FLAGS) $(M3_OPT) -ffunction-sections -fdata-sections -ffreestanding \
             $(INC) -Im3
