@@ -39,14 +39,18 @@ void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, 
         pin.derivative_input[i] = p->derivative_on_measurement ? (finite[i] ? -in->measurement[i] : 0.0f)
                                                                : pin.error[i];
     }
-    pid_state_t old = s->pid;
+    float old_integrator[FW_AXES], old_filter[FW_AXES]; /* (a whole pid_state_t copy is a byte-wise memcpy) */
+    for (int i = 0; i < FW_AXES; i++) {
+        old_integrator[i] = s->pid.integrator[i];
+        old_filter[i] = s->pid.filter[i];
+    }
     pid_out_t pout;
     pid_step(&p->pid, &s->pid, &pin, &pout);
     /* hold the axes that saw a bad sample */
     for (int i = 0; i < FW_AXES; i++) {
         if (!finite[i]) {
-            s->pid.integrator[i] = old.integrator[i];
-            s->pid.filter[i] = old.filter[i];
+            s->pid.integrator[i] = old_integrator[i];
+            s->pid.filter[i] = old_filter[i];
         } else {
             s->command[i] = pout.u[i];
         }

@@ -79,21 +79,20 @@ void est_refresh(const est_params_t *p, est_state_t *s)
 }
 
 /* median of 7 values >= +0 (window ranges pass the gate, deviations are absolute values).
- * min/max are exact, so any sorting gives the network's value; non-negative floats order as their
- * bit patterns, which the M3 compares without soft-float calls. */
+ * min/max are exact, so any network gives JAX's value: this is the filter's own merge network for 7,
+ * less the comparators the middle output does not depend on (14 of 16; Python's
+ * itertools.permutations check of all 5040 orders passes).  Non-negative floats order as their bit
+ * patterns, which the M3 compares without soft-float calls. */
+#define CSWAP(i, j) do { uint32_t lo_ = a[i] < a[j] ? a[i] : a[j]; a[j] ^= a[i] ^ lo_; a[i] = lo_; } while (0)
 static float median7(const float v[FW_HAMPEL_WINDOW])
 {
     uint32_t a[FW_HAMPEL_WINDOW];
-    for (int i = 0; i < FW_HAMPEL_WINDOW; i++) {
-        uint32_t x = fw_bits(v[i]);
-        int k = i;
-        while (k > 0 && a[k - 1] > x) { a[k] = a[k - 1]; k--; }
-        a[k] = x;
-    }
-    float m;
-    memcpy(&m, &a[FW_HAMPEL_WINDOW / 2], sizeof m);
-    return m;
+    for (int i = 0; i < FW_HAMPEL_WINDOW; i++) a[i] = fw_bits(v[i]);
+    CSWAP(0, 1); CSWAP(2, 3); CSWAP(4, 5); CSWAP(0, 2); CSWAP(1, 3); CSWAP(4, 6); CSWAP(1, 2);
+    CSWAP(5, 6); CSWAP(0, 4); CSWAP(1, 5); CSWAP(2, 6); CSWAP(2, 4); CSWAP(3, 5); CSWAP(3, 4);
+    return fw_from_bits(a[3]);
 }
+#undef CSWAP
 
 static void attitude_step(const est_params_t *p, est_state_t *s, float att[3], const float rates[3])
 {
@@ -216,7 +215,10 @@ static void kalman_step(const est_params_t *p, est_state_t *s, const float z[2],
         float T = p->kalman_period;
         x[0] = (xp + T * xv) + s->k_htt[i] * a[i];
         x[1] = xv + T * a[i];
-        memcpy(s->kalman_cov[i], cov[i].P, sizeof cov[i].P);
+        for (int r = 0; r < 2; r++) {
+            s->kalman_cov[i][r][0] = cov[i].P[r][0];
+            s->kalman_cov[i][r][1] = cov[i].P[r][1];
+        }
     }
 }
 

@@ -71,6 +71,9 @@ FW_INLINE float fw_reduce(float x, float k, float hi, float mid, float lo)
 /* wrap_angle: a - 2 pi round(a / 2 pi) with the three-part Cody-Waite split of 4 * pi/2 */
 static inline float fw_wrap_angle(float a)
 {
+    /* |a| <= 3: a / 2 pi rounds to k = +-0 (|a * 0x1.45f306p-3| <= 0.478), so the result is a (+0 for -0),
+     * without the multiply */
+    if ((fw_bits(a) & 0x7fffffffu) <= 0x40400000u) return fw_bits(a) == 0x80000000u ? 0.0f : a;
     float k = fw_roundevenf(a * 0x1.45f306p-3f);
     float r = fw_reduce(a, k, 0x1.92p+2f, 0x1.fb4p-10f, 0x1.4442d2p-22f);
     return fw_gt(r, FW_PI_F) ? r - FW_TWO_PI_F : (fw_lt(r, -FW_PI_F) ? r + FW_TWO_PI_F : r);
@@ -79,8 +82,10 @@ static inline float fw_wrap_angle(float a)
 /* sincos: one range reduction by pi/2 and the Taylor polynomials to r^15 / r^16 (Horner) */
 static inline void fw_sincos(float x, float *sin_out, float *cos_out)
 {
-    float k = fw_roundevenf(x * 0x1.45f306p-1f);
-    float r = fw_reduce(x, k, 0x1.92p+0f, 0x1.fb4p-12f, 0x1.4442d2p-24f);
+    /* |x| <= 0.78 (< pi/4): k rounds to +-0 (|x * 0x1.45f306p-1| <= 0.4966) and r is x (+0 for -0) */
+    int small = (fw_bits(x) & 0x7fffffffu) <= 0x3f47ae14u;
+    float k = small ? 0.0f : fw_roundevenf(x * 0x1.45f306p-1f);
+    float r = small ? (fw_bits(x) == 0x80000000u ? 0.0f : x) : fw_reduce(x, k, 0x1.92p+0f, 0x1.fb4p-12f, 0x1.4442d2p-24f);
     float r2 = r * r;
     float s = -0x1.ae7f3ep-41f;
     s = s * r2 + 0x1.612462p-33f;

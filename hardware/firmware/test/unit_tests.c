@@ -133,6 +133,47 @@ static void test_framing(void)
 
 static int same_bits(float a, float b) { return fw_bits(a) == fw_bits(b); }
 
+/* wrap_angle and sincos's reduction without the small-argument shortcuts of fw_math.h */
+static float wrap_ref(float a)
+{
+    float k = fw_roundevenf(a * 0x1.45f306p-3f);
+    float r = fw_reduce(a, k, 0x1.92p+2f, 0x1.fb4p-10f, 0x1.4442d2p-22f);
+    return fw_gt(r, FW_PI_F) ? r - FW_TWO_PI_F : (fw_lt(r, -FW_PI_F) ? r + FW_TWO_PI_F : r);
+}
+
+static float sincos_reduce_ref(float x, int *q)
+{
+    float k = fw_roundevenf(x * 0x1.45f306p-1f);
+    *q = fw_isfinite(k) ? ((int)k & 3) : 0;
+    return fw_reduce(x, k, 0x1.92p+0f, 0x1.fb4p-12f, 0x1.4442d2p-24f);
+}
+
+/* the shortcuts leave every bit: around their bounds, on both signs, zeros */
+static void test_angle_shortcuts(void)
+{
+    int bad = 0;
+    for (int i = -40000; i <= 40000; i++) {
+        float a = (float)i * 1e-4f;                                          /* [-4, 4] */
+        float b = fw_from_bits(0x40400000u + (uint32_t)(i % 64)) * (i < 0 ? -1.0f : 1.0f); /* about 3 */
+        float c = fw_from_bits(0x3f47ae14u + (uint32_t)(i % 64) - 32u) * (i < 0 ? -1.0f : 1.0f); /* about 0.78 */
+        const float xs[3] = {a, b, c};
+        for (int k = 0; k < 3; k++) {
+            bad += !same_bits(fw_wrap_angle(xs[k]), wrap_ref(xs[k]));
+            int q;
+            float r = sincos_reduce_ref(xs[k], &q), s0, c0, s1, c1;
+            fw_sincos(xs[k], &s0, &c0);
+            /* the polynomial at r, in quadrant q: sincos of r itself (|r| <= pi/4 takes q = 0) */
+            fw_sincos(r, &s1, &c1);
+            float s = q == 0 ? s1 : q == 1 ? c1 : q == 2 ? -s1 : -c1, co = q == 0 ? c1 : q == 1 ? -s1 : q == 2 ? -c1 : s1;
+            bad += !same_bits(s0, s) + !same_bits(c0, co);
+        }
+    }
+    CHECK(bad == 0);
+    float s, c;
+    fw_sincos(-0.0f, &s, &c);
+    CHECK(same_bits(s, 0.0f) && same_bits(c, 1.0f) && same_bits(fw_wrap_angle(-0.0f), 0.0f));
+}
+
 /* the bit-level helpers against the C library (round-to-nearest-even is the default mode) */
 static void test_math(void)
 {
@@ -176,6 +217,7 @@ static void test_math(void)
 int main(void)
 {
     test_math();
+    test_angle_shortcuts();
     test_failsafe();
     test_gains_store();
     test_framing();
