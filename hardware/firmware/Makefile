@@ -15,8 +15,9 @@ FPFLAGS = -ffp-contract=off -fno-math-errno -fno-fast-math
 INC = -I$(GAINS_DIR) -I. -Iinclude -Itest
 CFLAGS_HOST = $(WARN) $(FPFLAGS) -O2 $(INC)
 M3_FLAGS = -mcpu=cortex-m3 -mthumb -mfloat-abi=soft
-# -O2 (not -Os): 2 % fewer instructions per control step for 4.4 KB more flash (make m3-bench, make m3)
-M3_OPT ?= -O2
+# -O3 (not -Os): 7 % fewer instructions per control step for 16 KB more flash, half the 64 KB budget
+# (make m3-bench M3_OPT=-Os|-O2|-O3, make m3)
+M3_OPT ?= -O3
 CFLAGS_M3 = $(WARN) $(FPFLAGS) $(M3_FLAGS) $(M3_OPT) -ffunction-sections -fdata-sections -ffreestanding \
             $(INC) -Im3
 LDFLAGS_M3 = $(M3_FLAGS) -nostartfiles -specs=nano.specs -specs=nosys.specs -Wl,--gc-sections -Tm3/mps2_an385.ld
