@@ -36,3 +36,135 @@ float fw_sqrtf(float x)
 
 /* the library's sqrtf (sqrtss on x86, newlib's bit-by-bit soft sqrtf on the M3), for the bench */
 float fw_sqrtf_libm(float x) { return sqrtf(x); }
+
+/* The sincos polynomials on unpacked floats.  Each multiply and add is rounded to nearest even like
+ * the soft-float library's, so the results have the same bits; but the seventeen multiply-adds of a
+ * polynomial keep their operands unpacked (r^2 is unpacked once) and cost about a third of as many
+ * library calls.  Only normal operands and results take this path: a zero, a subnormal, an infinity
+ * or a NaN anywhere (an underflow, say) and the polynomials are evaluated by float operations instead.
+ * make unit compares both with the hardware's float32 arithmetic. */
+
+/* a normal float: sign, biased exponent 1..254, mantissa with its implicit bit in [2^23, 2^24) */
+typedef struct { uint32_t sign; int32_t exp; uint32_t mant; } unpacked_t;
+
+static inline int unpack(float x, unpacked_t *u)
+{
+    uint32_t b = fw_bits(x);
+    u->sign = b >> 31;
+    u->exp = (int32_t)((b >> 23) & 0xffu);
+    u->mant = (b & 0x7fffffu) | 0x800000u;
+    return u->exp >= 1 && u->exp <= 254;
+}
+
+static inline float pack(const unpacked_t *u)
+{
+    return fw_from_bits((u->sign << 31) | ((uint32_t)u->exp << 23) | (u->mant & 0x7fffffu));
+}
+
+/* m (24 bits) plus the dropped part rest, out of a weight whose half is half: round to nearest, ties to
+ * even; a carry to 2^24 renormalises */
+static inline void round_even(uint32_t *m, int32_t *e, uint32_t rest, uint32_t half)
+{
+    if (rest > half || (rest == half && (*m & 1u))) {
+        if (++*m == 0x1000000u) { *m = 0x800000u; ++*e; }
+    }
+}
+
+/* o = a b; 0 when the result is not a normal float */
+static inline int mul_u(const unpacked_t *a, const unpacked_t *b, unpacked_t *o)
+{
+    uint64_t p = (uint64_t)a->mant * b->mant; /* [2^46, 2^48) */
+    uint32_t hi = (uint32_t)(p >> 32), lo = (uint32_t)p, m;
+    int32_t e = a->exp + b->exp - 127;
+    if (hi & 0x8000u) {
+        m = (hi << 8) | (lo >> 24);
+        e++;
+        round_even(&m, &e, lo & 0xffffffu, 0x800000u);
+    } else {
+        m = (hi << 9) | (lo >> 23);
+        round_even(&m, &e, lo & 0x7fffffu, 0x400000u);
+    }
+    o->sign = a->sign ^ b->sign;
+    o->exp = e;
+    o->mant = m;
+    return e >= 1 && e <= 254;
+}
+
+/* o = a + b; 0 when the result is not a normal float (an exact zero included) */
+static inline int add_u(const unpacked_t *x, const unpacked_t *y, unpacked_t *o)
+{
+    const unpacked_t *a = x, *b = y;
+    if (a->exp < b->exp || (a->exp == b->exp && a->mant < b->mant)) { a = y; b = x; } /* |a| >= |b| */
+    uint32_t d = (uint32_t)(a->exp - b->exp);
+    /* three more bits: guard, round and sticky (whatever b loses in the alignment, folded into bit 0) */
+    uint32_t A = a->mant << 3, B;
+    if (d >= 27u) {
+        B = 1u;
+    } else {
+        uint32_t bb = b->mant << 3;
+        B = bb >> d;
+        if (bb & ((1u << d) - 1u)) B |= 1u;
+    }
+    int32_t e = a->exp;
+    uint32_t M;
+    if (a->sign == b->sign) {
+        M = A + B; /* < 2^28 */
+        if (M >> 27) { M = (M >> 1) | (M & 1u); e++; }
+    } else {
+        M = A - B; /* >= 0; a sticky bit only when d >= 4, and then at most one bit of normalisation */
+        if (M == 0u) return 0;
+        int lz = __builtin_clz(M) - 5; /* bring the leading one to bit 26 */
+        M <<= lz;
+        e -= lz;
+    }
+    uint32_t m = M >> 3;
+    round_even(&m, &e, M & 7u, 4u);
+    o->sign = a->sign;
+    o->exp = e;
+    o->mant = m;
+    return e >= 1 && e <= 254;
+}
+
+void fw_sincos_poly(float r, float r2, float *s_out, float *c_out)
+{
+    static const float sc[8] = FW_SIN_COEFFS, cc[9] = FW_COS_COEFFS;
+    unpacked_t ur, ur2, s, c, t, k;
+    int ok = unpack(r, &ur) & unpack(r2, &ur2);
+    if (ok) {
+        unpack(sc[0], &s);
+        for (int i = 1; i < 8; i++) {
+            unpack(sc[i], &k);
+            ok &= mul_u(&s, &ur2, &t);
+            ok &= add_u(&t, &k, &s);
+        }
+        ok &= mul_u(&ur, &s, &t);
+        s = t;
+        unpack(cc[0], &c);
+        for (int i = 1; i < 9; i++) {
+            unpack(cc[i], &k);
+            ok &= mul_u(&c, &ur2, &t);
+            ok &= add_u(&t, &k, &c);
+        }
+    }
+    if (!ok) {
+        fw_sincos_poly_float(r, r2, s_out, c_out);
+        return;
+    }
+    *s_out = pack(&s);
+    *c_out = pack(&c);
+}
+
+/* for make unit: the unpacked multiply and add on two floats, or NaN where they would fall back */
+float fw_test_mul(float a, float b)
+{
+    unpacked_t ua, ub, o;
+    if (!unpack(a, &ua) || !unpack(b, &ub) || !mul_u(&ua, &ub, &o)) return fw_from_bits(0x7fc00000u);
+    return pack(&o);
+}
+
+float fw_test_add(float a, float b)
+{
+    unpacked_t ua, ub, o;
+    if (!unpack(a, &ua) || !unpack(b, &ub) || !add_u(&ua, &ub, &o)) return fw_from_bits(0x7fc00000u);
+    return pack(&o);
+}

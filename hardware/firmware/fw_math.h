@@ -79,6 +79,31 @@ static inline float fw_wrap_angle(float a)
     return fw_gt(r, FW_PI_F) ? r - FW_TWO_PI_F : (fw_lt(r, -FW_PI_F) ? r + FW_TWO_PI_F : r);
 }
 
+/* The sincos polynomials, operation for operation: Taylor to r^15 / r^16 in Horner form. */
+#define FW_SIN_COEFFS {-0x1.ae7f3ep-41f, 0x1.612462p-33f, -0x1.ae6456p-26f, 0x1.71de3ap-19f, -0x1.a01a02p-13f, \
+                       0x1.111112p-7f, -0x1.555556p-3f, 1.0f}
+#define FW_COS_COEFFS {0x1.ae7f3ep-45f, -0x1.93974ap-37f, 0x1.1eed8ep-29f, -0x1.27e4fcp-22f, 0x1.a01a02p-16f, \
+                       -0x1.6c16c2p-10f, 0x1.555556p-5f, -0.5f, 1.0f}
+
+/* the same polynomials in float32 operations, one library call each (the reference, and the
+ * fallback of fw_sincos_poly) */
+static inline void fw_sincos_poly_float(float r, float r2, float *s_out, float *c_out)
+{
+    static const float sc[8] = FW_SIN_COEFFS, cc[9] = FW_COS_COEFFS;
+    float s = sc[0];
+    for (int i = 1; i < 8; i++) s = s * r2 + sc[i];
+    *s_out = r * s;
+    float c = cc[0];
+    for (int i = 1; i < 9; i++) c = c * r2 + cc[i];
+    *c_out = c;
+}
+
+/* fw_math.c: the same on unpacked floats (IEEE round to nearest even for each multiply and add),
+ * falling back to fw_sincos_poly_float wherever an operand or result is not a normal number */
+void fw_sincos_poly(float r, float r2, float *s_out, float *c_out);
+float fw_test_mul(float a, float b); /* make unit only */
+float fw_test_add(float a, float b);
+
 /* sincos: one range reduction by pi/2 and the Taylor polynomials to r^15 / r^16 (Horner) */
 static inline void fw_sincos(float x, float *sin_out, float *cos_out)
 {
@@ -86,25 +111,8 @@ static inline void fw_sincos(float x, float *sin_out, float *cos_out)
     int small = (fw_bits(x) & 0x7fffffffu) <= 0x3f47ae14u;
     float k = small ? 0.0f : fw_roundevenf(x * 0x1.45f306p-1f);
     float r = small ? (fw_bits(x) == 0x80000000u ? 0.0f : x) : fw_reduce(x, k, 0x1.92p+0f, 0x1.fb4p-12f, 0x1.4442d2p-24f);
-    float r2 = r * r;
-    float s = -0x1.ae7f3ep-41f;
-    s = s * r2 + 0x1.612462p-33f;
-    s = s * r2 + -0x1.ae6456p-26f;
-    s = s * r2 + 0x1.71de3ap-19f;
-    s = s * r2 + -0x1.a01a02p-13f;
-    s = s * r2 + 0x1.111112p-7f;
-    s = s * r2 + -0x1.555556p-3f;
-    s = s * r2 + 1.0f;
-    s = r * s;
-    float c = 0x1.ae7f3ep-45f;
-    c = c * r2 + -0x1.93974ap-37f;
-    c = c * r2 + 0x1.1eed8ep-29f;
-    c = c * r2 + -0x1.27e4fcp-22f;
-    c = c * r2 + 0x1.a01a02p-16f;
-    c = c * r2 + -0x1.6c16c2p-10f;
-    c = c * r2 + 0x1.555556p-5f;
-    c = c * r2 + -0.5f;
-    c = c * r2 + 1.0f;
+    float s, c;
+    fw_sincos_poly(r, r * r, &s, &c);
     int q = fw_isfinite(k) ? ((int)k & 3) : 0; /* mod(k, 4) for whole k of either sign */
     switch (q) {
     case 0: *sin_out = s; *cos_out = c; break;

@@ -149,6 +149,49 @@ static float sincos_reduce_ref(float x, int *q)
 }
 
 /* the shortcuts leave every bit: around their bounds, on both signs, zeros */
+/* the unpacked multiply and add against the hardware's float32 (round to nearest even), and the
+ * unpacked sincos polynomials against the float ones */
+static uint64_t rng_state = 88172645463325252ull;
+static uint32_t rng(void)
+{
+    rng_state ^= rng_state << 13;
+    rng_state ^= rng_state >> 7;
+    rng_state ^= rng_state << 17;
+    return (uint32_t)rng_state;
+}
+
+static void test_unpacked_arithmetic(void)
+{
+    long bad = 0, fast = 0;
+    for (long i = 0; i < 4000000; i++) {
+        uint32_t ua = rng(), ub = rng();
+        /* exponents close together half of the time, near cancellations an eighth */
+        if (i & 1) ub = (ub & 0x807fffffu) | (((((ua >> 23) & 0xffu) + (rng() % 60u) - 30u) & 0xffu) << 23);
+        if ((i & 7) == 3) ub = (ua & 0xfffff000u) | (rng() & 0xfffu) | ((rng() & 1u) << 31);
+        float a = fw_from_bits(ua), b = fw_from_bits(ub);
+        float m = fw_test_mul(a, b), s = fw_test_add(a, b);
+        if (!fw_isnan(m)) { fast++; bad += !same_bits(m, a * b); }
+        if (!fw_isnan(s)) { fast++; bad += !same_bits(s, a + b); }
+    }
+    CHECK(bad == 0 && fast > 5000000);
+    long bad_poly = 0;
+    for (uint32_t u = 0x30800000u; u <= 0x3f490fdbu; u += 251u) /* 2^-30 .. pi/4 */
+        for (uint32_t sign = 0; sign < 2u; sign++) {
+            float r = fw_from_bits(u | (sign << 31)), s0, c0, s1, c1;
+            fw_sincos_poly(r, r * r, &s0, &c0);
+            fw_sincos_poly_float(r, r * r, &s1, &c1);
+            bad_poly += !same_bits(s0, s1) + !same_bits(c0, c1);
+        }
+    float s0, c0, s1, c1;
+    const float odd[] = {0.0f, -0.0f, 1e-30f, 1e-45f, NAN, INFINITY};
+    for (size_t i = 0; i < sizeof odd / sizeof odd[0]; i++) {
+        fw_sincos_poly(odd[i], odd[i] * odd[i], &s0, &c0);
+        fw_sincos_poly_float(odd[i], odd[i] * odd[i], &s1, &c1);
+        bad_poly += !same_bits(s0, s1) + !same_bits(c0, c1);
+    }
+    CHECK(bad_poly == 0);
+}
+
 static void test_angle_shortcuts(void)
 {
     int bad = 0;
@@ -218,6 +261,7 @@ int main(void)
 {
     test_math();
     test_angle_shortcuts();
+    test_unpacked_arithmetic();
     test_failsafe();
     test_gains_store();
     test_framing();
