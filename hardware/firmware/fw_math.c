@@ -47,7 +47,7 @@ float fw_sqrtf_libm(float x) { return sqrtf(x); }
 /* a normal float: sign, biased exponent 1..254, mantissa with its implicit bit in [2^23, 2^24) */
 typedef struct { uint32_t sign; int32_t exp; uint32_t mant; } unpacked_t;
 
-static inline int unpack(float x, unpacked_t *u)
+FW_INLINE int unpack(float x, unpacked_t *u)
 {
     uint32_t b = fw_bits(x);
     u->sign = b >> 31;
@@ -56,14 +56,14 @@ static inline int unpack(float x, unpacked_t *u)
     return u->exp >= 1 && u->exp <= 254;
 }
 
-static inline float pack(const unpacked_t *u)
+FW_INLINE float pack(const unpacked_t *u)
 {
     return fw_from_bits((u->sign << 31) | ((uint32_t)u->exp << 23) | (u->mant & 0x7fffffu));
 }
 
 /* m (24 bits) plus the dropped part rest, out of a weight whose half is half: round to nearest, ties to
  * even; a carry to 2^24 renormalises */
-static inline void round_even(uint32_t *m, int32_t *e, uint32_t rest, uint32_t half)
+FW_INLINE void round_even(uint32_t *m, int32_t *e, uint32_t rest, uint32_t half)
 {
     if (rest > half || (rest == half && (*m & 1u))) {
         if (++*m == 0x1000000u) { *m = 0x800000u; ++*e; }
@@ -71,7 +71,7 @@ static inline void round_even(uint32_t *m, int32_t *e, uint32_t rest, uint32_t h
 }
 
 /* o = a b; 0 when the result is not a normal float */
-static inline int mul_u(const unpacked_t *a, const unpacked_t *b, unpacked_t *o)
+FW_INLINE int mul_u(const unpacked_t *a, const unpacked_t *b, unpacked_t *o)
 {
     uint64_t p = (uint64_t)a->mant * b->mant; /* [2^46, 2^48) */
     uint32_t hi = (uint32_t)(p >> 32), lo = (uint32_t)p, m;
@@ -91,7 +91,7 @@ static inline int mul_u(const unpacked_t *a, const unpacked_t *b, unpacked_t *o)
 }
 
 /* o = a + b; 0 when the result is not a normal float (an exact zero included) */
-static inline int add_u(const unpacked_t *x, const unpacked_t *y, unpacked_t *o)
+FW_INLINE int add_u(const unpacked_t *x, const unpacked_t *y, unpacked_t *o)
 {
     const unpacked_t *a = x, *b = y;
     if (a->exp < b->exp || (a->exp == b->exp && a->mant < b->mant)) { a = y; b = x; } /* |a| >= |b| */
@@ -132,6 +132,7 @@ void fw_sincos_poly(float r, float r2, float *s_out, float *c_out)
     int ok = unpack(r, &ur) & unpack(r2, &ur2);
     if (ok) {
         unpack(sc[0], &s);
+#pragma GCC unroll 8
         for (int i = 1; i < 8; i++) {
             unpack(sc[i], &k);
             ok &= mul_u(&s, &ur2, &t);
@@ -140,6 +141,7 @@ void fw_sincos_poly(float r, float r2, float *s_out, float *c_out)
         ok &= mul_u(&ur, &s, &t);
         s = t;
         unpack(cc[0], &c);
+#pragma GCC unroll 9
         for (int i = 1; i < 9; i++) {
             unpack(cc[i], &k);
             ok &= mul_u(&c, &ur2, &t);
