@@ -219,7 +219,7 @@ def test_m3_golden_under_qemu(goldens, build_dir, which):
 def test_m3_instructions_per_step(golden, build_dir):
     """Instructions per estimator + controller step on the M3 (QEMU -icount, deterministic): the stages
     partition the step, fw_sqrtf beats newlib's, and regression bounds just above the measured figures
-    (18.4k mean, 20.3k worst at -O3).  The issue's 16.8k (200 us at 84 MHz) is not reached: soft float."""
+    (17.7k mean, 19.6k worst at -O3).  The issue's 16.8k (200 us at 84 MHz) is not reached: soft float."""
     need("make", "arm-none-eabi-gcc", "qemu-system-arm")
     r = make(f"BUILD={build_dir}", "m3-bench", f"GOLDEN={golden}")
     m = re.search(r"estimator (\d+)/(\d+), controller (\d+)/(\d+), both (\d+)/(\d+)", r.stdout)
@@ -237,7 +237,7 @@ def test_m3_instructions_per_step(golden, build_dir):
     proto = [int(x) for x in re.search(r"SENSORS encode (\d+), decode (\d+); COMMAND encode (\d+), decode (\d+)",
                                        r.stdout).groups()]
     assert all(200 < x < 4000 for x in proto)
-    assert both <= 19000 and worst <= 21000  # regression bounds
+    assert both <= 18200 and worst <= 20200  # regression bounds
 
 
 def test_m3_link_and_gains_under_qemu(tmp_path):

@@ -6,7 +6,7 @@
 # CORE: arduino/ArduinoCore-sam; BNO055: adafruit/Adafruit_BNO055; SENSOR: adafruit/Adafruit_Sensor;
 # BUSIO: adafruit/Adafruit_BusIO; DUEFLASH: sebnil/DueFlashStorage.  OUT gets the objects, the core's
 # archive and jaxauv_due.elf; prints the sizes.  W=-Wall adds warnings (the IDE's default is -w);
-# OPT=-O2 adds what `--build-property compiler.c.extra_flags=-O2` would.
+# OPT=-O3 adds what `--build-property compiler.c.extra_flags=-O3` would.
 set -euo pipefail
 [ $# -eq 6 ] || { sed -n '2,10p' "$0"; exit 2; }
 O=$1 A=$2 BNO=$3 SEN=$4 BUS=$5 DFS=$6
