@@ -219,7 +219,8 @@ def test_m3_golden_under_qemu(goldens, build_dir, which):
 def test_m3_instructions_per_step(golden, build_dir):
     """Instructions per estimator + controller step on the M3 (QEMU -icount, deterministic): the stages
     partition the step, fw_sqrtf beats newlib's, and regression bounds just above the measured figures
-    (17.7k mean, 19.6k worst at -O3).  The issue's 16.8k (200 us at 84 MHz) is not reached: soft float."""
+    (16.6k mean, 18.5k worst at -O3): the mean within the issue's 16.8k (200 us at 84 MHz, one
+    instruction a cycle), the worst step not."""
     need("make", "arm-none-eabi-gcc", "qemu-system-arm")
     r = make(f"BUILD={build_dir}", "m3-bench", f"GOLDEN={golden}")
     m = re.search(r"estimator (\d+)/(\d+), controller (\d+)/(\d+), both (\d+)/(\d+)", r.stdout)
@@ -237,18 +238,22 @@ def test_m3_instructions_per_step(golden, build_dir):
     proto = [int(x) for x in re.search(r"SENSORS encode (\d+), decode (\d+); COMMAND encode (\d+), decode (\d+)",
                                        r.stdout).groups()]
     assert all(200 < x < 4000 for x in proto)
-    assert both <= 18200 and worst <= 20200  # regression bounds
+    assert both <= 16800  # the target, 200 us at 84 MHz
+    assert worst <= 19000  # a regression bound
 
 
-def test_m3_link_and_gains_under_qemu(tmp_path):
+def test_m3_link_and_gains_under_qemu(tmp_path, build_dir):
     """The board image over its UART: boot state, gains read back and set (CRC as the Python codec
     computes it), refused while armed or unstable, saved only with the right CRC; bad frames counted."""
     need("make", "arm-none-eabi-gcc", "qemu-system-arm")
     from jaxauv.hil import protocol as P
     from jaxauv.hil.messages import CAUSE, GAIN_OPTIONS, MODE, NAK_REASON, STATE, PROTOCOL_VERSION
-    from jaxauv.hil.pil import Link, Qemu, build_image
+    from jaxauv.hil.pil import Link, Qemu
 
-    elf, _ = build_image((FW / "generated" / "jaxauv_gains.h").read_text(), str(tmp_path))
+    # the committed gains header's image, shared with the size and deploy tests (jaxauv pil builds its own)
+    r = make(f"BUILD={build_dir}", "m3")
+    assert r.returncode == 0, r.stdout + r.stderr
+    elf = str(build_dir / "m3" / "jaxauv_mps2.elf")
     with Qemu(elf, str(tmp_path)) as q:
         link = Link(q.sock)
         boot = link.wait(lambda m: isinstance(m, P.Status), timeout=20)

@@ -125,35 +125,77 @@ FW_INLINE int add_u(const unpacked_t *x, const unpacked_t *y, unpacked_t *o)
     return e >= 1 && e <= 254;
 }
 
+/* One Horner stage s = s r2 + k on scalars (s's sign, exponent and mantissa; r2 > 0 as exponent and
+ * mantissa; k a constant's bits), for the polynomials' case of a normal product smaller than k in
+ * magnitude: k is then the larger addend (no swap) and the sum cannot be a zero.  0 otherwise. */
+FW_INLINE int horner_stage(uint32_t *ss, int32_t *es, uint32_t *ms, int32_t er, uint32_t mr, uint32_t k)
+{
+    uint64_t p = (uint64_t)*ms * mr;
+    uint32_t hi = (uint32_t)(p >> 32), lo = (uint32_t)p, m;
+    int32_t e = *es + er - 127;
+    if (hi & 0x8000u) {
+        m = (hi << 8) | (lo >> 24);
+        e++;
+        round_even(&m, &e, lo & 0xffffffu, 0x800000u);
+    } else {
+        m = (hi << 9) | (lo >> 23);
+        round_even(&m, &e, lo & 0x7fffffu, 0x400000u);
+    }
+    uint32_t sk = k >> 31, mk = (k & 0x7fffffu) | 0x800000u;
+    int32_t ek = (int32_t)((k >> 23) & 0xffu);
+    if (e < 1 || e > ek || (e == ek && m >= mk)) return 0;
+    uint32_t d = (uint32_t)(ek - e), A = mk << 3, B;
+    if (d >= 27u) {
+        B = 1u;
+    } else {
+        uint32_t bb = m << 3;
+        B = bb >> d;
+        if (bb & ((1u << d) - 1u)) B |= 1u;
+    }
+    uint32_t M;
+    int32_t eo = ek;
+    if (*ss == sk) {
+        M = A + B;
+        if (M >> 27) { M = (M >> 1) | (M & 1u); eo++; }
+    } else {
+        M = A - B; /* > 0: |t| < |k| */
+        int lz = __builtin_clz(M) - 5;
+        M <<= lz;
+        eo -= lz;
+    }
+    uint32_t mo = M >> 3;
+    round_even(&mo, &eo, M & 7u, 4u);
+    *ss = sk;
+    *es = eo;
+    *ms = mo;
+    return eo >= 1 && eo <= 254;
+}
+
 void fw_sincos_poly(float r, float r2, float *s_out, float *c_out)
 {
     static const float sc[8] = FW_SIN_COEFFS, cc[9] = FW_COS_COEFFS;
-    unpacked_t ur, ur2, s, c, t, k;
-    int ok = unpack(r, &ur) & unpack(r2, &ur2);
-    if (ok) {
-        unpack(sc[0], &s);
+    unpacked_t ur, ur2, s, c;
+    if (!(unpack(r, &ur) & unpack(r2, &ur2))) goto floats;
+    uint32_t ss = fw_bits(sc[0]) >> 31, ms = (fw_bits(sc[0]) & 0x7fffffu) | 0x800000u;
+    int32_t es = (int32_t)((fw_bits(sc[0]) >> 23) & 0xffu);
 #pragma GCC unroll 8
-        for (int i = 1; i < 8; i++) {
-            unpack(sc[i], &k);
-            ok &= mul_u(&s, &ur2, &t);
-            ok &= add_u(&t, &k, &s);
-        }
-        ok &= mul_u(&ur, &s, &t);
-        s = t;
-        unpack(cc[0], &c);
+    for (int i = 1; i < 8; i++)
+        if (!horner_stage(&ss, &es, &ms, ur2.exp, ur2.mant, fw_bits(sc[i]))) goto floats;
+    unpacked_t t = {ss, es, ms};
+    if (!mul_u(&ur, &t, &s)) goto floats;
+    uint32_t cs = fw_bits(cc[0]) >> 31, mc = (fw_bits(cc[0]) & 0x7fffffu) | 0x800000u;
+    int32_t ec = (int32_t)((fw_bits(cc[0]) >> 23) & 0xffu);
 #pragma GCC unroll 9
-        for (int i = 1; i < 9; i++) {
-            unpack(cc[i], &k);
-            ok &= mul_u(&c, &ur2, &t);
-            ok &= add_u(&t, &k, &c);
-        }
-    }
-    if (!ok) {
-        fw_sincos_poly_float(r, r2, s_out, c_out);
-        return;
-    }
+    for (int i = 1; i < 9; i++)
+        if (!horner_stage(&cs, &ec, &mc, ur2.exp, ur2.mant, fw_bits(cc[i]))) goto floats;
+    c.sign = cs;
+    c.exp = ec;
+    c.mant = mc;
     *s_out = pack(&s);
     *c_out = pack(&c);
+    return;
+floats:
+    fw_sincos_poly_float(r, r2, s_out, c_out);
 }
 
 /* for make unit: the unpacked multiply and add on two floats, or NaN where they would fall back */
