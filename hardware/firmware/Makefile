@@ -3,6 +3,7 @@
 #   make m3                         board image for mps2-an385, prints text/data/bss
 #   make m3-golden GOLDEN=DIR       replay DIR/golden.bin on the M3 build under QEMU
 #   make m3-bench GOLDEN=DIR        instructions per control step on the M3 build (QEMU -icount)
+#   make sincos-sweep               the unpacked sincos against the float one on 7.1e8 arguments (host)
 # GAINS_DIR=DIR builds the board image with DIR/jaxauv_gains.h (jaxauv export-c) instead of generated/
 CC ?= cc
 ARM_CC ?= arm-none-eabi-gcc
@@ -28,7 +29,7 @@ BOARD_SRC = $(APP_SRC) m3/startup.c m3/board_mps2.c
 HEADERS = $(wildcard *.h include/*.h test/*.h m3/*.h) $(GAINS_DIR)/jaxauv_gains.h
 GOLDEN_SRC = $(CORE) test/golden_replay.c test/golden_params.c
 
-.PHONY: all host unit test-golden m3 m3-golden m3-bench arduino-src clean
+.PHONY: all host unit sincos-sweep test-golden m3 m3-golden m3-bench arduino-src clean
 all: host
 
 $(BUILD)/m3/jaxauv_mps2.elf: $(BOARD_SRC) m3/mps2_an385.ld $(HEADERS)
@@ -62,6 +63,14 @@ $(BUILD)/host/unit_tests: $(APP_SRC:app.c=) test/unit_tests.c $(HEADERS)
 
 unit: $(BUILD)/host/unit_tests
 	$(BUILD)/host/unit_tests
+
+# not in the tests (minutes): the unpacked sincos polynomials on 7.1e8 arguments against the float ones
+$(BUILD)/host/sincos_sweep: fw_math.c test/sincos_sweep.c $(HEADERS)
+	@mkdir -p $(dir $@)
+	$(CC) $(CFLAGS_HOST) -o $@ fw_math.c test/sincos_sweep.c -lm
+
+sincos-sweep: $(BUILD)/host/sincos_sweep
+	$(BUILD)/host/sincos_sweep
 
 test-golden: $(BUILD)/host/golden_replay
 	@test -n "$(GOLDEN)" || { echo "make test-golden GOLDEN=DIR (a jaxauv export-c directory)"; exit 2; }
