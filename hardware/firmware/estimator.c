@@ -80,9 +80,9 @@ void est_refresh(const est_params_t *p, est_state_t *s)
 
 /* median of 7 values >= +0 (window ranges pass the gate, deviations are absolute values).
  * min/max are exact, so any network gives JAX's value: this is the filter's own merge network for 7,
- * less the comparators the middle output does not depend on (14 of 16; Python's
- * itertools.permutations check of all 5040 orders passes).  Non-negative floats order as their bit
- * patterns, which the M3 compares without soft-float calls. */
+ * less the comparators the middle output does not depend on (14 of 16; checked on all 5040 orders
+ * of seven distinct values when written).  Non-negative floats order as their bit patterns, which
+ * the M3 compares without soft-float calls. */
 #define CSWAP(i, j) do { uint32_t lo_ = a[i] < a[j] ? a[i] : a[j]; a[j] ^= a[i] ^ lo_; a[i] = lo_; } while (0)
 static float median7(const float v[FW_HAMPEL_WINDOW])
 {
