@@ -217,26 +217,43 @@ def test_m3_golden_under_qemu(goldens, build_dir, which):
 
 
 def test_m3_instructions_per_step(golden, build_dir):
-    """Instructions per estimator + controller step on the M3 (QEMU -icount); a regression bound, printed."""
+    """Instructions per estimator + controller step on the M3 (QEMU -icount, deterministic): the stages
+    partition the step, fw_sqrtf beats newlib's, and regression bounds just above the measured figures
+    (16.6k mean, 18.5k worst at -O3): the mean within the issue's 16.8k (200 us at 84 MHz, one
+    instruction a cycle), the worst step not."""
     need("make", "arm-none-eabi-gcc", "qemu-system-arm")
     r = make(f"BUILD={build_dir}", "m3-bench", f"GOLDEN={golden}")
     m = re.search(r"estimator (\d+)/(\d+), controller (\d+)/(\d+), both (\d+)/(\d+)", r.stdout)
     assert m, r.stdout + r.stderr
     est, _, ctl, _, both, worst = (int(x) for x in m.groups())
     print(r.stdout.strip(), f"-> {both / 84:.0f} us at 84 MHz and 1 cycle per instruction")
-    assert est > 2000 and ctl > 2000 and abs(both - est - ctl) <= 40
-    assert worst < 30000  # 26k measured: a regression bound
+    stages = {k: int(v) for k, v in re.findall(r"bench: stage (.+?): (\d+) instructions per step", r.stdout)}
+    assert len(stages) == 10 and min(stages.values()) > 0
+    est_stages = sum(v for k, v in stages.items() if k.startswith("estimator"))
+    # each printed mean is floored from the same SysTick counts that make the totals
+    assert abs(est_stages - est) <= 6 and abs(sum(stages.values()) - both) <= 10
+    assert abs(both - est - ctl) <= 2
+    calls = dict(re.findall(r"(fw_sqrtf|newlib sqrtf|sincos|fmul) (\d+)", r.stdout))
+    assert 0 < 3 * int(calls["fw_sqrtf"]) < int(calls["newlib sqrtf"])
+    proto = [int(x) for x in re.search(r"SENSORS encode (\d+), decode (\d+); COMMAND encode (\d+), decode (\d+)",
+                                       r.stdout).groups()]
+    assert all(200 < x < 4000 for x in proto)
+    assert both <= 16800  # the target, 200 us at 84 MHz
+    assert worst <= 19000  # a regression bound
 
 
-def test_m3_link_and_gains_under_qemu(tmp_path):
+def test_m3_link_and_gains_under_qemu(tmp_path, build_dir):
     """The board image over its UART: boot state, gains read back and set (CRC as the Python codec
     computes it), refused while armed or unstable, saved only with the right CRC; bad frames counted."""
     need("make", "arm-none-eabi-gcc", "qemu-system-arm")
     from jaxauv.hil import protocol as P
     from jaxauv.hil.messages import CAUSE, GAIN_OPTIONS, MODE, NAK_REASON, STATE, PROTOCOL_VERSION
-    from jaxauv.hil.pil import Link, Qemu, build_image
+    from jaxauv.hil.pil import Link, Qemu
 
-    elf, _ = build_image((FW / "generated" / "jaxauv_gains.h").read_text(), str(tmp_path))
+    # the committed gains header's image, shared with the size and deploy tests (jaxauv pil builds its own)
+    r = make(f"BUILD={build_dir}", "m3")
+    assert r.returncode == 0, r.stdout + r.stderr
+    elf = str(build_dir / "m3" / "jaxauv_mps2.elf")
     with Qemu(elf, str(tmp_path)) as q:
         link = Link(q.sock)
         boot = link.wait(lambda m: isinstance(m, P.Status), timeout=20)

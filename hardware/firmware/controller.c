@@ -1,5 +1,6 @@
 #include "controller.h"
 #include "fw_math.h"
+#include "fw_profile.h"
 
 #define YAW 4
 
@@ -21,6 +22,7 @@ void controller_refresh(const ctl_params_t *p, ctl_state_t *s)
         for (int j = 0; j < FW_PUMPS; j++) s->table_sq[r][j] = p->table[r][j] * p->table[r][j];
     s->q2 = p->max_flow * p->max_flow;
     s->inv_q2 = 1.0f / s->q2;
+    s->finite_q2 = fw_isfinite(s->q2) && fw_isfinite(s->inv_q2);
 }
 
 void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, ctl_out_t *out)
@@ -37,18 +39,23 @@ void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, 
         pin.derivative_input[i] = p->derivative_on_measurement ? (finite[i] ? -in->measurement[i] : 0.0f)
                                                                : pin.error[i];
     }
-    pid_state_t old = s->pid;
+    float old_integrator[FW_AXES], old_filter[FW_AXES]; /* (a whole pid_state_t copy is a byte-wise memcpy) */
+    for (int i = 0; i < FW_AXES; i++) {
+        old_integrator[i] = s->pid.integrator[i];
+        old_filter[i] = s->pid.filter[i];
+    }
     pid_out_t pout;
     pid_step(&p->pid, &s->pid, &pin, &pout);
     /* hold the axes that saw a bad sample */
     for (int i = 0; i < FW_AXES; i++) {
         if (!finite[i]) {
-            s->pid.integrator[i] = old.integrator[i];
-            s->pid.filter[i] = old.filter[i];
+            s->pid.integrator[i] = old_integrator[i];
+            s->pid.filter[i] = old_filter[i];
         } else {
             s->command[i] = pout.u[i];
         }
     }
+    FW_MARK(FW_MARK_CTL_PID);
     /* axis_flows_squared: rows picked by the command's sign, summed in Q^2 over the axes in order.
      * JAX forms h plus^2 + (1 - h) minus^2 with h in {0, 1}, which is exactly the picked row, and
      * adding a zero product to the non-negative sum changes nothing: so only the row's non-zero
@@ -58,19 +65,35 @@ void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, 
         float c = s->command[i];
         const float *row = s->table_sq[fw_gt(c, 0.0f) ? 2 * i : 2 * i + 1];
         float weight = p->actuation ? fw_absf(c) : c * c;
-        for (int j = 0; j < FW_PUMPS; j++)
-            if (fw_bits(row[j]) << 1) acc[j] = acc[j] + weight * row[j];
+        int exact = !fw_isnan(weight);
+        for (int j = 0; j < FW_PUMPS; j++) {
+            if (!(fw_bits(row[j]) << 1)) continue;
+            /* w 1 = w, and +0 + v = v for the v >= +0 this adds (a NaN weight takes the long way) */
+            float v = exact && fw_bits(row[j]) == 0x3f800000u ? weight : weight * row[j];
+            acc[j] = exact && fw_bits(acc[j]) == 0 ? v : acc[j] + v;
+        }
     }
+    /* a pump no row drives has acc = +0, and +0 times a finite positive constant is +0: skipped */
+    int zero[FW_PUMPS];
     float flows_sq[FW_PUMPS];
-    for (int j = 0; j < FW_PUMPS; j++) flows_sq[j] = s->q2 * acc[j];
+    for (int j = 0; j < FW_PUMPS; j++) {
+        zero[j] = fw_bits(acc[j]) == 0 && s->finite_q2;
+        flows_sq[j] = zero[j] ? 0.0f : s->q2 * acc[j];
+    }
+    FW_MARK(FW_MARK_CTL_TABLE);
     /* mix */
     if (p->mixer) {
         /* XLA divides by a broadcast scalar as a multiply by its reciprocal: so does this */
-        float load_max = flows_sq[0] * s->inv_q2;
-        for (int j = 1; j < FW_PUMPS; j++) load_max = fw_maxf(load_max, flows_sq[j] * s->inv_q2);
-        float inv_peak = 1.0f / fw_maxf(load_max, 1.0f);
-        for (int j = 0; j < FW_PUMPS; j++) flows_sq[j] = flows_sq[j] * inv_peak;
+        float load_max = zero[0] ? 0.0f : flows_sq[0] * s->inv_q2;
+        for (int j = 1; j < FW_PUMPS; j++) load_max = fw_maxf(load_max, zero[j] ? 0.0f : flows_sq[j] * s->inv_q2);
+        /* within the limit the peak is 1, its reciprocal 1, and x 1 = x for every non-NaN x (a NaN
+         * flow ends as 0 either way): only an overload costs the division and the seven products */
+        if (!fw_le(load_max, 1.0f)) {
+            float inv_peak = 1.0f / fw_maxf(load_max, 1.0f);
+            for (int j = 0; j < FW_PUMPS; j++) flows_sq[j] = flows_sq[j] * inv_peak;
+        }
     }
+    FW_MARK(FW_MARK_CTL_MIX);
     for (int j = 0; j < FW_PUMPS; j++) {
         float f = fw_clipf(fw_safe_sqrt(flows_sq[j]), 0.0f, p->max_flow);
         int ok = fw_isfinite(f);

@@ -1,5 +1,6 @@
 #include "estimator.h"
 #include "fw_math.h"
+#include "fw_profile.h"
 
 #define MAD_TO_SIGMA 0x1.7b8bacp+0f /* float32(1.4826) */
 #define TWO_SQRT3 0x1.bb67aep+1f    /* float32(2 sqrt 3) */
@@ -72,24 +73,26 @@ void est_refresh(const est_params_t *p, est_state_t *s)
         s->k_q2[i] = q2 * (T * T) / 2.0f;
         s->k_qt[i] = q2 * T;
     }
+    s->hampel_k = p->hampel_n_sigma * MAD_TO_SIGMA;
+    s->kalman_axes_alike = fw_bits(s->k_r2[0]) == fw_bits(s->k_r2[1]) && fw_bits(s->k_q3[0]) == fw_bits(s->k_q3[1])
+                           && fw_bits(s->k_q2[0]) == fw_bits(s->k_q2[1]) && fw_bits(s->k_qt[0]) == fw_bits(s->k_qt[1]);
 }
 
 /* median of 7 values >= +0 (window ranges pass the gate, deviations are absolute values).
- * min/max are exact, so any sorting gives the network's value; non-negative floats order as their
- * bit patterns, which the M3 compares without soft-float calls. */
+ * min/max are exact, so any network gives JAX's value: this is the filter's own merge network for 7,
+ * less the comparators the middle output does not depend on (14 of 16; checked on all 5040 orders
+ * of seven distinct values when written).  Non-negative floats order as their bit patterns, which
+ * the M3 compares without soft-float calls. */
+#define CSWAP(i, j) do { uint32_t lo_ = a[i] < a[j] ? a[i] : a[j]; a[j] ^= a[i] ^ lo_; a[i] = lo_; } while (0)
 static float median7(const float v[FW_HAMPEL_WINDOW])
 {
     uint32_t a[FW_HAMPEL_WINDOW];
-    for (int i = 0; i < FW_HAMPEL_WINDOW; i++) {
-        uint32_t x = fw_bits(v[i]);
-        int k = i;
-        while (k > 0 && a[k - 1] > x) { a[k] = a[k - 1]; k--; }
-        a[k] = x;
-    }
-    float m;
-    memcpy(&m, &a[FW_HAMPEL_WINDOW / 2], sizeof m);
-    return m;
+    for (int i = 0; i < FW_HAMPEL_WINDOW; i++) a[i] = fw_bits(v[i]);
+    CSWAP(0, 1); CSWAP(2, 3); CSWAP(4, 5); CSWAP(0, 2); CSWAP(1, 3); CSWAP(4, 6); CSWAP(1, 2);
+    CSWAP(5, 6); CSWAP(0, 4); CSWAP(1, 5); CSWAP(2, 6); CSWAP(2, 4); CSWAP(3, 5); CSWAP(3, 4);
+    return fw_from_bits(a[3]);
 }
+#undef CSWAP
 
 static void attitude_step(const est_params_t *p, est_state_t *s, float att[3], const float rates[3])
 {
@@ -110,16 +113,26 @@ static void attitude_step(const est_params_t *p, est_state_t *s, float att[3], c
 static int triangulate(const est_params_t *p, const est_state_t *s, const float ranges[FW_SONARS],
                        const uint8_t ok[FW_SONARS], const trig_t *c, float offset[2])
 {
-    int all_ok = 1;
-    float py[FW_SONARS], pz[FW_SONARS];
+    /* a fix needs all three beams: without one the caller keeps the previous fix, and nothing else
+     * reads the triangle (JAX forms it with a stand-in range of 1 m, and discards it) */
     for (int j = 0; j < FW_SONARS; j++) {
         float x = ranges[j];
-        int beam_ok = fw_isfinite(x) && fw_ge(x, p->min_range) && fw_le(x, p->max_range) && ok[j];
-        all_ok &= beam_ok;
-        float r = beam_ok ? x : 1.0f;
+        if (!(fw_isfinite(x) && fw_ge(x, p->min_range) && fw_le(x, p->max_range) && ok[j])) return 0;
+    }
+    float py[FW_SONARS], pz[FW_SONARS];
+    for (int j = 0; j < FW_SONARS; j++) {
+        float r = ranges[j];
         float by = p->mounts[3 * j + 1] + r * s->beam_cos[j];
         float bz = p->mounts[3 * j + 2] + r * (-s->beam_sin[j]);
-        body_to_earth_yz(c, p->mounts[3 * j], by, bz, &py[j], &pz[j]);
+        float mx = p->mounts[3 * j];
+        if ((fw_bits(mx) << 1) == 0 && fw_isfinite(c->y0) && fw_isfinite(c->z0)) {
+            /* a beam at x = 0: r0 0 is a zero, and +-0 + v = v for v != 0 */
+            float vy = c->y1 * by, vz = c->z1 * by;
+            py[j] = (fw_bits(vy) << 1) ? vy + c->y2 * bz : (c->y0 * mx + vy) + c->y2 * bz;
+            pz[j] = (fw_bits(vz) << 1) ? vz + c->z2 * bz : (c->z0 * mx + vz) + c->z2 * bz;
+        } else {
+            body_to_earth_yz(c, mx, by, bz, &py[j], &pz[j]);
+        }
     }
     float b0 = py[1] - py[0], b1 = pz[1] - pz[0];
     float c0 = py[2] - py[0], c1 = pz[2] - pz[0];
@@ -127,8 +140,7 @@ static int triangulate(const est_params_t *p, const est_state_t *s, const float 
     float sides2 = ((b0 * b0 + b1 * b1) + (c0 * c0 + c1 * c1)) + (d0 * d0 + d1 * d1);
     float cross = b0 * c1 - b1 * c0;
     float quality = TWO_SQRT3 * fw_absf(cross) / (fw_gt(sides2, 0.0f) ? sides2 : 1.0f);
-    int valid = all_ok && fw_ge(quality, p->min_quality);
-    if (!valid) return 0; /* the caller keeps the previous fix */
+    if (!fw_ge(quality, p->min_quality)) return 0;
     float l1 = (c0 * (c0 - b0) + c1 * (c1 - b1)) / (2.0f * cross);
     float cy = (py[0] + 0.5f * b0) + l1 * (-b1);
     float cz = (pz[0] + 0.5f * b1) + l1 * b0;
@@ -137,29 +149,76 @@ static int triangulate(const est_params_t *p, const est_state_t *s, const float 
     return 1;
 }
 
+/* |x| < 2^127: x + x is exact and finite, and 0.5 (x + x) is x (zeros and subnormals too) */
+static inline int fw_doubles_exactly(float x) { return (fw_bits(x) & 0x7f800000u) < 0x7f000000u; }
+
+/* Without a fix JAX still computes x + 0 (z - x0) and P - 0 P, and v - (+-0) = v for a finite v that
+ * is not a zero (for v = -0 it could be +0): the hold is exact for such entries.  |z|, |x0| < 2^126
+ * keeps z - x0 finite, so the +0 gain times it is a zero. */
+static inline int fw_nonzero_finite(float v) { return (fw_bits(v) << 1) != 0 && fw_isfinite(v); }
+static inline int fw_below_2_126(float v) { return (fw_bits(v) & 0x7f800000u) < 0x7e800000u; }
+
+/* one axis's gain and next prior covariance: a function of its covariance, the fix's validity and the
+ * parameters only, so an axis with the same bits as the other takes the other's result */
+typedef struct { float g0, g1, P[2][2]; } kalman_cov_t;
+
+static void kalman_cov(const est_params_t *p, const est_state_t *s, int i, int ok, kalman_cov_t *o)
+{
+    const float (*P)[2] = s->kalman_cov[i];
+    float n00, n01, n10, n11;
+    o->g0 = o->g1 = 0.0f;
+    if (!ok && fw_nonzero_finite(P[0][0]) && fw_nonzero_finite(P[0][1]) && fw_nonzero_finite(P[1][0])
+        && fw_nonzero_finite(P[1][1])) {
+        n00 = P[0][0]; n01 = P[0][1]; n10 = P[1][0]; n11 = P[1][1];
+    } else {
+        /* XLA divides by a broadcast denominator as a multiply by its reciprocal: so does this
+         * (without a fix the gain is +0 and the reciprocal unused) */
+        if (ok) {
+            float inv = 1.0f / (P[0][0] + s->k_r2[i]);
+            o->g0 = P[0][0] * inv;
+            o->g1 = P[1][0] * inv;
+        }
+        n00 = P[0][0] - o->g0 * P[0][0]; n01 = P[0][1] - o->g0 * P[0][1];
+        n10 = P[1][0] - o->g1 * P[0][0]; n11 = P[1][1] - o->g1 * P[0][1];
+    }
+    /* the symmetrising 0.5 (n + n) of a diagonal entry is n itself below 2^127 (no overflow) */
+    float p00 = fw_doubles_exactly(n00) ? n00 : 0.5f * (n00 + n00), p01 = 0.5f * (n01 + n10);
+    float p11 = fw_doubles_exactly(n11) ? n11 : 0.5f * (n11 + n11);
+    float T = p->kalman_period;
+    o->P[0][0] = ((p00 + s->k_2t[i] * p01) + s->k_tt[i] * p11) + s->k_q3[i];
+    o->P[0][1] = (p01 + T * p11) + s->k_q2[i];
+    o->P[1][0] = o->P[0][1];
+    o->P[1][1] = p11 + s->k_qt[i];
+}
+
 static void kalman_step(const est_params_t *p, est_state_t *s, const float z[2], const float a[2], int ok,
                         float position[2])
 {
+    kalman_cov_t cov[2];
+    kalman_cov(p, s, 0, ok, &cov[0]);
+    /* sway and heave usually share their noise parameters and start, so their covariances stay equal */
+    if (s->kalman_axes_alike && memcmp(s->kalman_cov[0], s->kalman_cov[1], sizeof s->kalman_cov[0]) == 0)
+        cov[1] = cov[0];
+    else
+        kalman_cov(p, s, 1, ok, &cov[1]);
     for (int i = 0; i < 2; i++) {
         float *x = s->kalman_mean[i];
-        float (*P)[2] = s->kalman_cov[i];
-        /* XLA divides by a broadcast denominator as a multiply by its reciprocal: so does this */
-        float inv = 1.0f / (P[0][0] + s->k_r2[i]);
-        float g0 = ok ? P[0][0] * inv : 0.0f;
-        float g1 = ok ? P[1][0] * inv : 0.0f;
-        float innov = z[i] - x[0];
-        float xp = x[0] + g0 * innov, xv = x[1] + g1 * innov;
-        float n00 = P[0][0] - g0 * P[0][0], n01 = P[0][1] - g0 * P[0][1];
-        float n10 = P[1][0] - g1 * P[0][0], n11 = P[1][1] - g1 * P[0][1];
-        float p00 = 0.5f * (n00 + n00), p01 = 0.5f * (n01 + n10), p11 = 0.5f * (n11 + n11);
+        float xp, xv;
+        if (!ok && fw_below_2_126(z[i]) && fw_below_2_126(x[0]) && fw_nonzero_finite(x[0])
+            && fw_nonzero_finite(x[1])) {
+            xp = x[0]; xv = x[1];
+        } else {
+            float innov = z[i] - x[0];
+            xp = x[0] + cov[i].g0 * innov; xv = x[1] + cov[i].g1 * innov;
+        }
         position[i] = xp;
         float T = p->kalman_period;
         x[0] = (xp + T * xv) + s->k_htt[i] * a[i];
         x[1] = xv + T * a[i];
-        P[0][0] = ((p00 + s->k_2t[i] * p01) + s->k_tt[i] * p11) + s->k_q3[i];
-        P[0][1] = (p01 + T * p11) + s->k_q2[i];
-        P[1][0] = P[0][1];
-        P[1][1] = p11 + s->k_qt[i];
+        for (int r = 0; r < 2; r++) {
+            s->kalman_cov[i][r][0] = cov[i].P[r][0];
+            s->kalman_cov[i][r][1] = cov[i].P[r][1];
+        }
     }
 }
 
@@ -169,6 +228,7 @@ void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out
     float att[3] = {in->attitude[0] + s->attitude0[0], in->attitude[1] + s->attitude0[1],
                     fw_wrap_angle(in->attitude[2] + s->attitude0[2])};
     if (p->attitude_filter) attitude_step(p, s, att, in->rates);
+    FW_MARK(FW_MARK_EST_ATTITUDE);
 
     int due = p->sonar_every <= 1 || (s->tick % p->sonar_every) == 0;
     /* Hampel: in-range, echoed samples enter the window; a spike far from the median is replaced */
@@ -184,11 +244,18 @@ void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out
             col[w] = ok ? shifted : s->hampel_values[w][j];
             values[w][j] = col[w];
         }
-        float med = median7(col);
-        for (int w = 0; w < FW_HAMPEL_WINDOW; w++) dev[w] = fw_absf(col[w] - med);
-        float mad = median7(dev);
-        float threshold = fw_maxf(p->hampel_n_sigma * MAD_TO_SIGMA * mad, p->hampel_floor);
-        accepted[j] = ok && fw_le(fw_absf(x - med), threshold);
+        /* a sample that is not ok is not accepted whatever the window says: its medians are not needed */
+        accepted[j] = 0;
+        if (ok) {
+            float med = median7(col);
+            /* x - x is +0 for a finite x: the window's repeats of the median (whole millimetres repeat) */
+            int finite = fw_isfinite(med);
+            for (int w = 0; w < FW_HAMPEL_WINDOW; w++)
+                dev[w] = finite && fw_bits(col[w]) == fw_bits(med) ? 0.0f : fw_absf(col[w] - med);
+            float mad = median7(dev);
+            float threshold = fw_maxf(s->hampel_k * mad, p->hampel_floor); /* (n_sigma 1.4826) mad */
+            accepted[j] = (uint8_t)fw_le(fw_absf(x - med), threshold);
+        }
         last[j] = accepted[j] ? x : s->hampel_last[j];
     }
     if (due) {
@@ -200,17 +267,20 @@ void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out
     }
     uint8_t ok[FW_SONARS];
     for (int j = 0; j < FW_SONARS; j++) ok[j] = s->hampel_accepted[j] && due;
+    FW_MARK(FW_MARK_EST_HAMPEL);
 
     /* one rotation for the triangulation and the acceleration; its roll and pitch are next step's filter input */
     trig_t c = trig(att);
     s->att_sin[0] = c.sf; s->att_cos[0] = c.cf;
     s->att_sin[1] = c.st; s->att_cos[1] = c.ct;
+    FW_MARK(FW_MARK_EST_TRIG);
     float offset[2];
     int valid = due && triangulate(p, s, s->hampel_last, ok, &c, offset);
     if (valid) {
         s->fix[0] = offset[0] - p->bias_correction[0];
         s->fix[1] = offset[1] - p->bias_correction[1];
     }
+    FW_MARK(FW_MARK_EST_TRIANGULATE);
     float estimate[2];
     if (p->estimator == 0) {
         float accel[2];
@@ -220,6 +290,7 @@ void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out
         estimate[0] = s->fix[0];
         estimate[1] = s->fix[1];
     }
+    FW_MARK(FW_MARK_EST_FUSION);
     s->estimate[0] = estimate[0];
     s->estimate[1] = estimate[1];
     out->measurement[0] = in->surge;

@@ -95,6 +95,15 @@ static void test_gains_store(void)
 
 static void test_framing(void)
 {
+    /* the table CRC is the generated header's recurrence, on the check string and on random data */
+    CHECK(proto_crc16(0xFFFFu, (const uint8_t *)"123456789", 9) == 0x6F91u);
+    uint8_t bytes[300];
+    srand(7);
+    for (size_t i = 0; i < sizeof bytes; i++) bytes[i] = (uint8_t)rand();
+    int bad_crc = 0;
+    for (size_t n = 0; n <= sizeof bytes; n += 13)
+        bad_crc += proto_crc16((uint16_t)n, bytes, n) != jaxauv_crc16((uint16_t)n, bytes, (uint32_t)n);
+    CHECK(bad_crc == 0);
     proto_params_t pp = {JAXAUV_PROTOCOL_VERSION};
     proto_state_t rx;
     proto_init(&pp, &rx);
@@ -124,6 +133,90 @@ static void test_framing(void)
 
 static int same_bits(float a, float b) { return fw_bits(a) == fw_bits(b); }
 
+/* wrap_angle and sincos's reduction without the small-argument shortcuts of fw_math.h */
+static float wrap_ref(float a)
+{
+    float k = fw_roundevenf(a * 0x1.45f306p-3f);
+    float r = fw_reduce(a, k, 0x1.92p+2f, 0x1.fb4p-10f, 0x1.4442d2p-22f);
+    return fw_gt(r, FW_PI_F) ? r - FW_TWO_PI_F : (fw_lt(r, -FW_PI_F) ? r + FW_TWO_PI_F : r);
+}
+
+static float sincos_reduce_ref(float x, int *q)
+{
+    float k = fw_roundevenf(x * 0x1.45f306p-1f);
+    *q = fw_isfinite(k) ? ((int)k & 3) : 0;
+    return fw_reduce(x, k, 0x1.92p+0f, 0x1.fb4p-12f, 0x1.4442d2p-24f);
+}
+
+/* the shortcuts leave every bit: around their bounds, on both signs, zeros */
+/* the unpacked multiply and add against the hardware's float32 (round to nearest even), and the
+ * unpacked sincos polynomials against the float ones */
+static uint64_t rng_state = 88172645463325252ull;
+static uint32_t rng(void)
+{
+    rng_state ^= rng_state << 13;
+    rng_state ^= rng_state >> 7;
+    rng_state ^= rng_state << 17;
+    return (uint32_t)rng_state;
+}
+
+static void test_unpacked_arithmetic(void)
+{
+    long bad = 0, fast = 0;
+    for (long i = 0; i < 4000000; i++) {
+        uint32_t ua = rng(), ub = rng();
+        /* exponents close together half of the time, near cancellations an eighth */
+        if (i & 1) ub = (ub & 0x807fffffu) | (((((ua >> 23) & 0xffu) + (rng() % 60u) - 30u) & 0xffu) << 23);
+        if ((i & 7) == 3) ub = (ua & 0xfffff000u) | (rng() & 0xfffu) | ((rng() & 1u) << 31);
+        float a = fw_from_bits(ua), b = fw_from_bits(ub);
+        float m = fw_test_mul(a, b), s = fw_test_add(a, b);
+        if (!fw_isnan(m)) { fast++; bad += !same_bits(m, a * b); }
+        if (!fw_isnan(s)) { fast++; bad += !same_bits(s, a + b); }
+    }
+    CHECK(bad == 0 && fast > 5000000);
+    long bad_poly = 0;
+    for (uint32_t u = 0x30800000u; u <= 0x3f490fdbu; u += 251u) /* 2^-30 .. pi/4 */
+        for (uint32_t sign = 0; sign < 2u; sign++) {
+            float r = fw_from_bits(u | (sign << 31)), s0, c0, s1, c1;
+            fw_sincos_poly(r, r * r, &s0, &c0);
+            fw_sincos_poly_float(r, r * r, &s1, &c1);
+            bad_poly += !same_bits(s0, s1) + !same_bits(c0, c1);
+        }
+    float s0, c0, s1, c1;
+    const float odd[] = {0.0f, -0.0f, 1e-30f, 1e-45f, NAN, INFINITY};
+    for (size_t i = 0; i < sizeof odd / sizeof odd[0]; i++) {
+        fw_sincos_poly(odd[i], odd[i] * odd[i], &s0, &c0);
+        fw_sincos_poly_float(odd[i], odd[i] * odd[i], &s1, &c1);
+        bad_poly += !same_bits(s0, s1) + !same_bits(c0, c1);
+    }
+    CHECK(bad_poly == 0);
+}
+
+static void test_angle_shortcuts(void)
+{
+    int bad = 0;
+    for (int i = -40000; i <= 40000; i++) {
+        float a = (float)i * 1e-4f;                                          /* [-4, 4] */
+        float b = fw_from_bits(0x40400000u + (uint32_t)(i % 64)) * (i < 0 ? -1.0f : 1.0f); /* about 3 */
+        float c = fw_from_bits(0x3f47ae14u + (uint32_t)(i % 64) - 32u) * (i < 0 ? -1.0f : 1.0f); /* about 0.78 */
+        const float xs[3] = {a, b, c};
+        for (int k = 0; k < 3; k++) {
+            bad += !same_bits(fw_wrap_angle(xs[k]), wrap_ref(xs[k]));
+            int q;
+            float r = sincos_reduce_ref(xs[k], &q), s0, c0, s1, c1;
+            fw_sincos(xs[k], &s0, &c0);
+            /* the polynomial at r, in quadrant q: sincos of r itself (|r| <= pi/4 takes q = 0) */
+            fw_sincos(r, &s1, &c1);
+            float s = q == 0 ? s1 : q == 1 ? c1 : q == 2 ? -s1 : -c1, co = q == 0 ? c1 : q == 1 ? -s1 : q == 2 ? -c1 : s1;
+            bad += !same_bits(s0, s) + !same_bits(c0, co);
+        }
+    }
+    CHECK(bad == 0);
+    float s, c;
+    fw_sincos(-0.0f, &s, &c);
+    CHECK(same_bits(s, 0.0f) && same_bits(c, 1.0f) && same_bits(fw_wrap_angle(-0.0f), 0.0f));
+}
+
 /* the bit-level helpers against the C library (round-to-nearest-even is the default mode) */
 static void test_math(void)
 {
@@ -145,6 +238,20 @@ static void test_math(void)
     CHECK(fw_eq(0.0f, -0.0f) && !fw_lt(-0.0f, 0.0f) && !fw_eq(NAN, NAN) && !fw_lt(NAN, 1.0f));
     CHECK(same_bits(fw_wrap_angle(-0.0f), 0.0f));  /* (-0 - (-0) k 2 pi) is +0, as in JAX */
     CHECK(fw_wrap_angle(7.0f) > 0.71f && fw_wrap_angle(7.0f) < 0.72f && fw_wrap_angle(-3.2f) > 3.0f);
+    /* fw_sqrtf: every float in [1, 4) (each mantissa, both exponent parities), each exponent on a
+     * spread of mantissas, and the library's cases */
+    uint32_t bad_sqrt = 0;
+    for (uint32_t u = 0x3f800000u; u < 0x40800000u; u++)
+        bad_sqrt += !same_bits(fw_sqrtf(fw_from_bits(u)), sqrtf(fw_from_bits(u)));
+    for (uint32_t e = 0; e < 256u; e++)
+        for (uint32_t k = 0; k < 4096u; k++) {
+            uint32_t u = (e << 23) | ((k * 2053u) & 0x7fffffu) | (k == 4095u ? 0x7fffffu : 0u);
+            float y = fw_from_bits(u), z = fw_from_bits(u | 0x80000000u);
+            bad_sqrt += !same_bits(fw_sqrtf(y), sqrtf(y)) + !same_bits(fw_sqrtf(z), sqrtf(z));
+        }
+    CHECK(bad_sqrt == 0);
+    CHECK(same_bits(fw_sqrtf(-0.0f), -0.0f) && same_bits(fw_sqrtf(0.0f), 0.0f) && fw_sqrtf(1.0f / 0.0f) > 1e38f);
+    CHECK(same_bits(fw_sqrtf(0x1.fffffep+127f), sqrtf(0x1.fffffep+127f)) && same_bits(fw_sqrtf(0x1p-126f), 0x1p-63f));
     float s, c;
     fw_sincos(2.0f, &s, &c);
     CHECK(fabsf(s - sinf(2.0f)) < 2e-7f && fabsf(c - cosf(2.0f)) < 2e-7f);
@@ -153,6 +260,8 @@ static void test_math(void)
 int main(void)
 {
     test_math();
+    test_angle_shortcuts();
+    test_unpacked_arithmetic();
     test_failsafe();
     test_gains_store();
     test_framing();
