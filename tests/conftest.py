@@ -1,9 +1,35 @@
-"""Shared fixtures: float64 where a test compares against analytic values or an oracle."""
+"""Shared fixtures: float64 where a test compares against analytic values or an oracle.
+
+One persistent XLA compilation cache serves the whole test run, in this
+process and in every process a test starts (the emulated Due, the CLI, PIL's
+models, Dask workers inherit it through the environment): the closed loop is
+compiled once per shape and option set instead of once per process.  The
+cache lives in a temporary folder removed at the end, so no run sees another
+run's executables; a JAX_COMPILATION_CACHE_DIR set by the caller is used as
+it is and kept.
+"""
+
+import os
+import shutil
+import tempfile
 
 import jax
 import pytest
 
 import jaxauv
+
+_OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
+if _OWN_CACHE:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxauv-test-xla-cache-")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")  # small programs compile faster
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _OWN_CACHE:
+        shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 
 
 @pytest.fixture
