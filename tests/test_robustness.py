@@ -369,16 +369,70 @@ def test_resume_equals_uninterrupted_and_outputs(uninterrupted, study_files, cap
     assert all(os.path.getsize(p) > 0 for p in paths) and len(paths) == 7
 
 
-def test_dask_local_cluster_gives_the_same_bits(uninterrupted, study_files):
+def test_dask_local_cluster_survives_a_killed_worker_with_the_same_bits(uninterrupted, study_files):
     pytest.importorskip("distributed", reason="needs dask[distributed] (pip install 'jaxauv[dask]')")
+    import signal
+
+    import dask
+    from distributed.diagnostics.plugin import SchedulerPlugin
+
     from jaxauv.robustness.engines import Dask
 
-    _, full = uninterrupted
+    _, ref = uninterrupted
     d, spec = study_files
-    with Dask("local:2") as engine:
-        _, merged = run_study(spec, str(d / "dask"), engine=engine, progress=False)
-    np.testing.assert_array_equal(merged.metrics, full.metrics)
-    np.testing.assert_array_equal(merged.histogram, full.histogram)
+    killed = {}
+
+    class Dispatches(SchedulerPlugin):
+        """Which worker each chunk task is sent to, and which worker finished it."""
+
+        def __init__(self, scheduler):
+            self.scheduler, self.sent, self.done = scheduler, [], []
+
+        def transition(self, key, start, finish, *args, stimulus_id=None, **kwargs):
+            if not str(key).startswith("jaxauv-chunk-"):
+                return
+            if finish == "processing":
+                self.sent.append((key, self.scheduler.tasks[key].processing_on.address))
+            elif start == "processing" and finish == "memory":
+                self.done.append((key, kwargs.get("worker")))
+
+    class KillAfterFirst:
+        """The Dask engine, killing (SIGKILL) a worker that is running a chunk once the first chunk is back."""
+
+        def __init__(self, inner):
+            self.inner, self.name = inner, inner.name
+
+        def run(self, spec, chunks):
+            for i, r in enumerate(self.inner.run(spec, chunks)):
+                if i == 0:
+                    sched = self.inner.cluster.scheduler
+                    busy = [a for a, ws in sched.workers.items() if ws.processing]
+                    addr = busy[-1]
+                    killed["addr"] = addr
+                    os.kill(pids[addr], signal.SIGKILL)
+                yield r
+
+    # no work stealing: a chunk moves to another worker only when its worker dies
+    with dask.config.set({"distributed.scheduler.work-stealing": False}):
+        with Dask("local:2") as engine:
+            sched = engine.cluster.scheduler
+            rec = Dispatches(sched)
+            sched.add_plugin(rec, name="jaxauv-test-dispatches")
+            pids = engine.client.run(os.getpid)
+            _, merged = run_study(spec, str(d / "kill"), engine=KillAfterFirst(engine), progress=False)
+    # the study completed and equals the in-process run to the bit (same chunk shape, another engine)
+    assert merged.have.all()
+    np.testing.assert_array_equal(merged.metrics, ref.metrics)
+    np.testing.assert_array_equal(merged.histogram, ref.histogram)
+    # only the chunks the killed worker held unfinished were sent again, each once more
+    addr = killed["addr"]
+    held = {k for k, a in rec.sent if a == addr} - {k for k, a in rec.done if a == addr}
+    counts = {}
+    for k, _ in rec.sent:
+        counts[k] = counts.get(k, 0) + 1
+    again = {k for k, n in counts.items() if n > 1}
+    assert len(held) >= 1 and again == held and all(counts[k] == 2 for k in again)
+    assert len(rec.sent) == 3 + len(held) and len({k for k, _ in rec.done}) == 3
 
 
 def test_gradient_worst_case_climbs_and_is_verified_on_the_hard_logic(uninterrupted):
@@ -390,13 +444,20 @@ def test_gradient_worst_case_climbs_and_is_verified_on_the_hard_logic(uninterrup
     hist = np.array(g["smooth_margin_history_m"])  # (steps, starts)
     assert hist.shape == (3, 2) and np.all(np.isfinite(hist))
     assert np.max(hist[-1]) > np.max(hist[0])  # the ascent raises the smooth margin
-    assert g["rollouts"] == 4 + 2 * 3 + 4 and g["min_wall_clearance_m"] == pytest.approx(
-        min(g["hard_clearance_of_candidates_m"]))
-    # the reported figure is a hard-logic run: re-running its inputs gives it again
+    assert g["rollouts"] == 4 + 2 * 3 + 4 and g["wall_severity_m"] == pytest.approx(
+        max(g["hard_severity_of_candidates_m"]))
+    # the reported figure is a hard-logic run: re-running its inputs gives it again, severity = F_peak / k - clearance
     cols = study.spread.columns()
     vals = np.array([[g["inputs"][c] for c in cols]])
     m, _ = study.evaluate(vals, np.array([g["noise_index"]]))
-    assert m[0, study.metric_names.index("min_wall_clearance_m")] == pytest.approx(g["min_wall_clearance_m"], abs=1e-6)
+    names = study.metric_names
+    k = float(study.base.scenario.pipe.wall.stiffness)
+    assert m[0, names.index("min_wall_clearance_m")] == pytest.approx(g["min_wall_clearance_m"], abs=1e-6)
+    assert m[0, names.index("peak_contact_force_n")] == pytest.approx(g["peak_contact_force_n"], abs=1e-4)
+    assert g["wall_severity_m"] == pytest.approx(g["peak_contact_force_n"] / k - g["min_wall_clearance_m"], abs=1e-9)
+    # the Monte Carlo worst is the most severe run of the study
+    from jaxauv.robustness.worst import severity
+    assert wc["monte_carlo"]["wall_severity_m"] == pytest.approx(np.nanmax(severity(study, merged.metrics)))
     sp = study.spread
     for q, s in sp.slices():  # the projection keeps the search inside the box
         b = q.bounds()

@@ -44,11 +44,13 @@ def stats_rows(study: Study, merged: Merged) -> np.ndarray:
 
 
 def worst_indices(study: Study, merged: Merged, count=WORST_COUNT) -> list[int]:
-    """Runs ranked worst first: non-finite, then by the smallest wall clearance."""
+    """Runs ranked worst first: non-finite, then by the wall severity (:func:`.worst.severity`: the hardest
+    strike, or the smallest clearance where nothing touched)."""
+    from .worst import severity
+
     rows = np.flatnonzero(merged.have)
-    clr = merged.column("min_wall_clearance_m")[rows]
-    bad = merged.column("nonfinite")[rows] > 0
-    key = np.where(bad | ~np.isfinite(clr), -np.inf, clr)
+    sev = severity(study, merged.metrics[rows])
+    key = np.where(~np.isfinite(sev), -np.inf, -sev)
     return [int(i) for i in rows[np.argsort(key, kind="stable")[:count]]]
 
 
@@ -166,16 +168,19 @@ def format_table(summary: dict) -> str:
         top = sorted(((k, v["total"]) for k, v in idx.items() if v["total"] is not None), key=lambda kv: -kv[1])[:5]
         lines.append("  " + ", ".join(f"{k} {v:.3f}" for k, v in top))
     lines.append("")
-    lines.append("worst runs (smallest wall clearance):")
+    lines.append("worst runs (hardest wall strike, else smallest wall clearance):")
     for w in summary["worst"]:
-        lines.append(f"  run {w['index']}: clearance {w['metrics']['min_wall_clearance_m']} m, "
+        lines.append(f"  run {w['index']}: peak contact force {w['metrics']['peak_contact_force_n']:.4g} N, "
+                     f"clearance {w['metrics']['min_wall_clearance_m']:.4g} m, "
                      f"failures {','.join(w['failures']) or 'none'}")
     wc = summary.get("worst_case")
     if wc:
         lines.append("")
-        lines.append(f"worst case by gradients: clearance {wc['gradient']['min_wall_clearance_m']:.4g} m (hard logic) "
-                     f"after {wc['gradient']['rollouts']} rollouts; Monte Carlo worst "
-                     f"{wc['monte_carlo']['min_wall_clearance_m']:.4g} m after {wc['monte_carlo']['rollouts']}")
+        for who, label in (("gradient", "worst case by gradients"), ("monte_carlo", "Monte Carlo worst")):
+            e = wc[who]
+            lines.append(f"{label:24s}: wall severity {e['wall_severity_m']:.4g} m (peak contact force "
+                         f"{e['peak_contact_force_n']:.4g} N, clearance {e['min_wall_clearance_m']:.4g} m; hard logic) "
+                         f"after {e['rollouts']} rollouts")
     return "\n".join(lines)
 
 

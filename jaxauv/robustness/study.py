@@ -158,7 +158,7 @@ class Study:
             unit = AXIS_UNITS[a][0]
             names += [f"{a}.rise_time_s", f"{a}.settling_time_s", f"{a}.overshoot_pct",
                       f"{a}.steady_state_error_{unit}"]
-        return names + ["min_wall_clearance_m", "first_contact_time_s", "y_at_min_clearance_m",
+        return names + ["min_wall_clearance_m", "peak_contact_force_n", "first_contact_time_s", "y_at_min_clearance_m",
                         "z_at_min_clearance_m", "pitch_at_min_clearance_deg", "yaw_at_min_clearance_deg",
                         "pump_activity_pct", "sonar_fix_fraction", "controller_faults",
                         "nonfinite"]
@@ -192,7 +192,7 @@ class Study:
         finite = (jnp.all(jnp.isfinite(traj.eta)) & jnp.all(jnp.isfinite(traj.nu))
                   & jnp.all(jnp.isfinite(traj.pump_flows)))
         deg = 180.0 / jnp.pi
-        out += [jnp.min(clr), first, traj.eta[i_min, 1], traj.eta[i_min, 2], traj.eta[i_min, 4] * deg,
+        out += [jnp.min(clr), jnp.max(traj.contact_force), first, traj.eta[i_min, 1], traj.eta[i_min, 2], traj.eta[i_min, 4] * deg,
                 traj.eta[i_min, 5] * deg, activity,
                 jnp.mean(traj.fix_valid.astype(dtype)), traj.faults.astype(dtype), (~finite).astype(dtype)]
         return jnp.stack([jnp.asarray(o, dtype) for o in out]), signals[::self.stride]

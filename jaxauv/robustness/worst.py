@@ -1,22 +1,40 @@
 """Worst case by gradients: projected ascent on the uncertain parameters, verified on the hard logic.
 
+What is searched for is the hardest wall strike, scored by the *wall
+severity* [m]
+
+    severity = F_peak / k - min_t clearance(t)
+
+with F_peak the peak contact force over the run [N] and k the wall's
+stiffness [N/m].  Without contact F_peak = 0 and the severity is minus the
+smallest clearance (negative: how far the hull stayed from the wall); in
+contact the clearance is minus the penetration and F_peak / k its
+spring-equivalent compression, so the score keeps climbing with the strike's
+depth and speed (the damping term of the force) after the clearance has
+bottomed out at a few millimetres -- the gradient of the clearance alone
+vanishes there, which is why a clearance-only margin stopped finding
+anything once the hull could no longer pass through the wall.  Both terms are
+0 at first touch, so the score is continuous across it.
+
 The search runs on the smooth surrogate of the closed loop (smooth switching
-logic, sensor rounding off; the same noise realisation as the run it starts
-from) and maximises a smooth wall-contact margin, ``-softmin_t(clearance)``
-(a log-sum-exp of width ``temperature``).  The continuous parameters are
-scaled to [0, 1] over their support (log scale for ``log_uniform``; a normal's
-support is its cut at mean +- NORMAL_CUT std); each optax Adam step is followed
-by the box projection (a clip).  Discrete quantities (``choice``, stuck-off
-pumps) stay at the starting run's values.  Starts: the worst Monte Carlo runs
-and the box corner the rank correlations point to.  Every end point (and the
-best point of each path) is then run on the hard logic with the quantised
-sensors, and only that figure is reported.
+logic, smooth wall, sensor rounding off; the same noise realisation as the
+run it starts from) and maximises the same score with both extremes smoothed,
+``T logsumexp(F_t / (k T)) + T logsumexp(-clearance_t / T)`` (width
+``temperature`` T).  The continuous parameters are scaled to [0, 1] over
+their support (log scale for ``log_uniform``; a normal's support is its cut
+at mean +- NORMAL_CUT std); each optax Adam step is followed by the box
+projection (a clip).  Discrete quantities (``choice``, stuck-off pumps) stay
+at the starting run's values.  Starts: the most severe Monte Carlo runs of
+the pool and the box corner the rank correlations point to.  Every end point
+(and the best point of each path) is then run on the hard logic with the
+quantised sensors, and only that figure is reported.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import time
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +69,20 @@ def _si_scale(study: Study) -> np.ndarray:
     return scale
 
 
+def wall_stiffness(study: Study) -> float:
+    """k of the scenario's pipe wall [N/m] (1 in open water, where the contact force is always 0)."""
+    wall = study.base.scenario.pipe.wall
+    return 1.0 if wall is None else float(np.asarray(wall.stiffness))
+
+
+def severity(study: Study, metrics: np.ndarray) -> np.ndarray:
+    """(n,) wall severity [m] of runs from their metrics: F_peak / k - min clearance (non-finite runs: NaN)."""
+    names = study.metric_names
+    f = metrics[:, names.index("peak_contact_force_n")]
+    c = metrics[:, names.index("min_wall_clearance_m")]
+    return np.where(metrics[:, names.index("nonfinite")] > 0, np.nan, f / wall_stiffness(study) - c)
+
+
 def smooth_base(base: Base) -> Base:
     sc = base.scenario
     sensors = None if sc.sensors is None else without_quantisation(sc.sensors)
@@ -59,7 +91,7 @@ def smooth_base(base: Base) -> Base:
 
 def gradient_worst_case(study: Study, merged: Merged, *, pool: int | None = None, starts: int = 4,
                         steps: int = 20, learning_rate: float = 0.1, temperature: float = 1e-3) -> dict:
-    """Search for the smallest wall clearance; returns the report's ``worst_case`` entry.
+    """Search for the most severe wall strike; returns the report's ``worst_case`` entry.
 
     ``pool``: how many Monte Carlo runs (the first ones, in design order) the
     starts are taken from (default all).  Rollout counts: the Monte Carlo
@@ -77,16 +109,17 @@ def gradient_worst_case(study: Study, merged: Merged, *, pool: int | None = None
     n_have = int(merged.have.sum())
     pool = n_have if pool is None else min(pool, n_have)
     rows = np.flatnonzero(merged.have)[:pool]
-    clr = merged.column("min_wall_clearance_m")
-    order = rows[np.argsort(np.where(np.isfinite(clr[rows]), clr[rows], np.inf), kind="stable")]
+    sev_all = severity(study, merged.metrics)
+    sev = np.where(np.isfinite(sev_all[rows]), sev_all[rows], -np.inf)
+    order = rows[np.argsort(-sev, kind="stable")]
     picks = [int(i) for i in order[:max(1, starts - 1)]]
     values = merged.values[picks]
     noise = np.array([int(design(study.spread, study.spec.n_base, i, i + 1)[3][0]) for i in picks])
-    # the corner the rank correlations point to (lower clearance), from the worst run's discrete values and noise
-    rho = spearman(merged.values[rows][:, idx], clr[rows])
+    # the corner the rank correlations point to (higher severity), from the worst run's discrete values and noise
+    rho = spearman(merged.values[rows][:, idx], np.where(np.isfinite(sev), sev, np.nan))
     rho = np.nan_to_num(rho)
     corner = values[0].copy()
-    corner[idx] = np.where(rho < 0, hi, np.where(rho > 0, lo, 0.5 * (lo + hi)))
+    corner[idx] = np.where(rho > 0, hi, np.where(rho < 0, lo, 0.5 * (lo + hi)))
     values = np.concatenate([values, corner[None]])
     noise = np.concatenate([noise, noise[:1]])
 
@@ -105,6 +138,7 @@ def gradient_worst_case(study: Study, merged: Merged, *, pool: int | None = None
     scale = jnp.asarray(_si_scale(study), study.spec.dtype)
     jidx = jnp.asarray(idx)
     base = smooth_base(study.base)
+    inv_k = 1.0 / wall_stiffness(study)
 
     def from_unit(s):
         return jnp.where(jlog > 0, jnp.exp(jllo + s * (jlhi - jllo)), jlo + s * (jhi - jlo))
@@ -116,9 +150,12 @@ def gradient_worst_case(study: Study, merged: Merged, *, pool: int | None = None
         vehicle, scenario = perturb(base, study.layout, x, k_turbulence)
         # the array layout: its gradient compiles faster than the batched one's
         traj = rollout(vehicle, base.gains, scenario, key=k_sensors if scenario.sensors is not None else None)
-        c = traj.wall_clearance
-        return temperature * jax.nn.logsumexp(-c / temperature)  # smooth max of -clearance
+        t = temperature
+        # smooth severity: smooth max of the force's compression plus smooth max of -clearance
+        return (t * jax.nn.logsumexp(traj.contact_force * (inv_k / t))
+                + t * jax.nn.logsumexp(-traj.wall_clearance / t))
 
+    t0 = time.perf_counter()
     grad_fn = jax.jit(jax.vmap(jax.value_and_grad(margin)))
     opt = optax.adam(learning_rate)
     s = jnp.asarray(to_unit(values), study.spec.dtype)
@@ -140,22 +177,32 @@ def gradient_worst_case(study: Study, merged: Merged, *, pool: int | None = None
     cand[:, idx] = from_unit_np(candidates_s)
     cnoise = np.concatenate([noise, noise])
     metrics, _ = study.evaluate(cand, cnoise)  # the hard logic, quantised sensors
-    hard = metrics[:, study.metric_names.index("min_wall_clearance_m")]
-    j = int(np.nanargmin(hard))
+    hard = severity(study, metrics)
+    search_s = time.perf_counter() - t0
+    j = int(np.nanargmax(hard))
     mc_rows = np.flatnonzero(merged.have)
-    mc_clr = np.where(np.isfinite(clr[mc_rows]), clr[mc_rows], np.inf)
-    mc_worst = int(mc_rows[np.argmin(mc_clr)])
+    mc_sev = np.where(np.isfinite(sev_all[mc_rows]), sev_all[mc_rows], -np.inf)
+    mc_worst = int(mc_rows[np.argmax(mc_sev)])
     cols = study.spread.columns()
+    names = study.metric_names
+
+    def figures(m):
+        return {"wall_severity_m": float(severity(study, m[None])[0]),
+                "peak_contact_force_n": float(m[names.index("peak_contact_force_n")]),
+                "min_wall_clearance_m": float(m[names.index("min_wall_clearance_m")])}
+
     return {
         "method": (f"optax Adam (lr {learning_rate}) with box projection on {idx.size} continuous parameters, "
-                   f"{len(values)} starts x {steps} steps on the smooth surrogate; margin = softmax_t(-clearance), "
-                   f"width {temperature} m; end and best points verified on the hard logic"),
-        "gradient": {"min_wall_clearance_m": float(hard[j]), "inputs": dict(zip(cols, cand[j].tolist())),
+                   f"{len(values)} starts x {steps} steps on the smooth surrogate; margin = wall severity "
+                   f"F_peak/k - min clearance with both extremes smoothed (log-sum-exp, width {temperature} m); "
+                   f"end and best points verified on the hard logic"),
+        "gradient": {**figures(metrics[j]), "inputs": dict(zip(cols, cand[j].tolist())),
                      "noise_index": int(cnoise[j]), "rollouts": int(pool + len(values) * steps + len(cand)),
                      "pool": int(pool), "gradient_evaluations": int(len(values) * steps),
-                     "hard_checks": int(len(cand)), "smooth_margin_history_m": history,
-                     "hard_clearance_of_candidates_m": hard.tolist()},
-        "monte_carlo": {"min_wall_clearance_m": float(clr[mc_worst]), "run": mc_worst,
+                     "hard_checks": int(len(cand)), "search_s_with_compile": round(search_s, 2),
+                     "smooth_margin_history_m": history,
+                     "hard_severity_of_candidates_m": hard.tolist()},
+        "monte_carlo": {**figures(merged.metrics[mc_worst]), "run": mc_worst,
                         "rollouts": int(np.searchsorted(mc_rows, mc_worst) + 1), "runs_total": int(len(mc_rows)),
                         "inputs": dict(zip(cols, merged.values[mc_worst].tolist()))},
     }
