@@ -1,6 +1,7 @@
 """Benchmark: plain-NumPy per-step closed loop vs jaxauv (single and batched) vs one controller step.
 
     python experiments/bench_rollout.py [--batch 4096] [--repeats 5] [--host-devices 2] [--json]
+    python experiments/bench_rollout.py --levers base,unroll=2,unroll=5,nowall [--batch 2048] [--json]
 
 * NumPy: the float64 oracle of tests/numpy_oracle.py (a Python loop over
   ticks and RK4 steps), run for a short horizon (``--numpy-duration``, 5 s =
@@ -25,6 +26,11 @@
   ``jaxauv.controller.compile_controller`` (parameters baked in, AOT, flat
   arrays; the JSON figure), and through plain ``jax.jit`` / ``eqx.filter_jit``
   (shown in the table).
+
+* ``--levers base,unroll=2,nowall,batch=B``: only the batched rollout, one
+  compile per lever, then ``--lever-rounds`` rounds of alternating calls
+  (every lever sees the same load), medians and ratios to the first lever,
+  and whether each lever's final states equal the first's to the bit.
 
 JAX runs in its default float32; the NumPy oracle runs in float64.
 """
@@ -163,6 +169,54 @@ def bench_batched(vehicle, gains, scenario, batch, repeats, devices=1, sensors=F
                 call=lambda: jax.block_until_ready(compiled(setpoints, keys)))
 
 
+def bench_levers(vehicle, gains, scenario, batch, rounds, devices, levers):
+    """Throughput levers side by side in this process: each lever compiled once, then ``rounds`` rounds of
+    alternating calls (so every lever sees the same load); steps/s from each lever's median call.
+
+    Levers: ``base``; ``unroll=U`` (the batched substep scan unrolled U times,
+    :data:`jaxauv.plant.SUBSTEP_UNROLL`); ``nowall`` (open water: what the
+    wall costs); ``batch=B`` (another batch size).  Each lever's final states
+    are compared with the base's: ``same_bits`` (unroll must keep them).
+    """
+    import jaxauv.plant as plant_mod
+
+    calls, info = {}, {}
+    base_unroll = plant_mod.SUBSTEP_UNROLL
+    for lever in levers:
+        sc, b = scenario, batch
+        if lever.startswith("unroll="):
+            plant_mod.SUBSTEP_UNROLL = int(lever.split("=", 1)[1])
+        elif lever == "nowall":
+            sc = eqx.tree_at(lambda s: s.pipe.wall, scenario, None, is_leaf=lambda x: x is None)
+        elif lever.startswith("batch="):
+            b = int(lever.split("=", 1)[1])
+        elif lever != "base":
+            raise SystemExit(f"--levers: unknown lever {lever!r} (base, unroll=U, nowall, batch=B)")
+        try:
+            r = bench_batched(vehicle, gains, sc, b, 1, devices=devices)
+        finally:
+            plant_mod.SUBSTEP_UNROLL = base_unroll
+        calls[lever] = r["call"]
+        info[lever] = dict(batch=b, compile_s=r["compile_s"], times=[])
+    finals = {}
+    for _ in range(rounds):
+        for lever, call in calls.items():
+            t0 = time.perf_counter()
+            out = call()
+            info[lever]["times"].append(time.perf_counter() - t0)
+            finals[lever] = np.asarray(out.eta[:, -1, :])
+    steps = scenario.ticks * scenario.substeps
+    ref = finals[levers[0]]
+    for lever in levers:
+        e = info[lever]
+        e["median_s"] = float(np.median(e["times"]))
+        e["steps_per_s"] = e["batch"] * steps / e["median_s"]
+        e["ratio_to_first"] = e["steps_per_s"] / (info[levers[0]]["batch"] * steps / info[levers[0]]["median_s"])
+        if e["batch"] == info[levers[0]]["batch"]:
+            e["same_bits_as_first"] = bool(np.array_equal(finals[lever], ref))
+    return info
+
+
 def interleaved_overheads(base, others, rounds):
     """Median over ``rounds`` of (time of each of ``others`` / time of ``base``) - 1, calls alternating.
 
@@ -217,7 +271,20 @@ def main(argv=None):
     ap.add_argument("--host-devices", type=int, default=_N_HOST,
                     help="XLA CPU devices to shard the batch over (default 2, one per core; 1 = plain vmap)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    ap.add_argument("--levers", help="only compare throughput levers side by side, comma-separated, the first "
+                                     "the reference: base, unroll=U, nowall, batch=B (e.g. base,unroll=2,nowall)")
+    ap.add_argument("--lever-rounds", type=int, default=5, help="alternating rounds for --levers (median)")
     args = ap.parse_args(argv)
+    if args.levers:
+        load_start = os.getloadavg()
+        n_dev = min(args.host_devices, len(jax.devices()))
+        scenario = jaxauv.make_scenario(SETPOINT, current=CURRENT, duration=60.0)
+        info = bench_levers(jaxauv.paper_vehicle(), _gains(), scenario, args.batch, args.lever_rounds, n_dev,
+                            args.levers.split(","))
+        result = {"levers": info, "host_devices": n_dev,
+                  "load_average_1min": [load_start[0], os.getloadavg()[0]]}
+        print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+        return result
 
     t_start = time.perf_counter()
     load_start = os.getloadavg()
