@@ -170,8 +170,9 @@ def format_table(summary: dict) -> str:
     lines.append("")
     lines.append("worst runs (hardest wall strike, else smallest wall clearance):")
     for w in summary["worst"]:
-        lines.append(f"  run {w['index']}: peak contact force {w['metrics']['peak_contact_force_n']:.4g} N, "
-                     f"clearance {w['metrics']['min_wall_clearance_m']:.4g} m, "
+        g = lambda v: "n/a" if v is None else f"{v:.4g}"  # noqa: E731 - a non-finite run's figures are null
+        lines.append(f"  run {w['index']}: peak contact force {g(w['metrics']['peak_contact_force_n'])} N, "
+                     f"clearance {g(w['metrics']['min_wall_clearance_m'])} m, "
                      f"failures {','.join(w['failures']) or 'none'}")
     wc = summary.get("worst_case")
     if wc:
