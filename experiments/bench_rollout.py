@@ -1,7 +1,7 @@
 """Benchmark: plain-NumPy per-step closed loop vs jaxauv (single and batched) vs one controller step.
 
     python experiments/bench_rollout.py [--batch 4096] [--repeats 5] [--host-devices 2] [--json]
-    python experiments/bench_rollout.py --levers base,unroll=2,unroll=5,nowall [--batch 2048] [--json]
+    python experiments/bench_rollout.py --levers base,nowall,batch=4096 [--batch 2048] [--json]
 
 * NumPy: the float64 oracle of tests/numpy_oracle.py (a Python loop over
   ticks and RK4 steps), run for a short horizon (``--numpy-duration``, 5 s =
@@ -27,7 +27,7 @@
   arrays; the JSON figure), and through plain ``jax.jit`` / ``eqx.filter_jit``
   (shown in the table).
 
-* ``--levers base,unroll=2,nowall,batch=B``: only the batched rollout, one
+* ``--levers base,nowall,batch=B``: only the batched rollout, one
   compile per lever, then ``--lever-rounds`` rounds of alternating calls
   (every lever sees the same load), medians and ratios to the first lever,
   and whether each lever's final states equal the first's to the bit.
@@ -173,29 +173,20 @@ def bench_levers(vehicle, gains, scenario, batch, rounds, devices, levers):
     """Throughput levers side by side in this process: each lever compiled once, then ``rounds`` rounds of
     alternating calls (so every lever sees the same load); steps/s from each lever's median call.
 
-    Levers: ``base``; ``unroll=U`` (the batched substep scan unrolled U times,
-    :data:`jaxauv.plant.SUBSTEP_UNROLL`); ``nowall`` (open water: what the
-    wall costs); ``batch=B`` (another batch size).  Each lever's final states
-    are compared with the base's: ``same_bits`` (unroll must keep them).
+    Levers: ``base``; ``nowall`` (open water: what the wall costs); ``batch=B``
+    (another batch size).  Each lever's final states are compared with the
+    first's where the batch is the same (``same_bits_as_first``).
     """
-    import jaxauv.plant as plant_mod
-
     calls, info = {}, {}
-    base_unroll = plant_mod.SUBSTEP_UNROLL
     for lever in levers:
         sc, b = scenario, batch
-        if lever.startswith("unroll="):
-            plant_mod.SUBSTEP_UNROLL = int(lever.split("=", 1)[1])
-        elif lever == "nowall":
+        if lever == "nowall":
             sc = eqx.tree_at(lambda s: s.pipe.wall, scenario, None, is_leaf=lambda x: x is None)
         elif lever.startswith("batch="):
             b = int(lever.split("=", 1)[1])
         elif lever != "base":
-            raise SystemExit(f"--levers: unknown lever {lever!r} (base, unroll=U, nowall, batch=B)")
-        try:
-            r = bench_batched(vehicle, gains, sc, b, 1, devices=devices)
-        finally:
-            plant_mod.SUBSTEP_UNROLL = base_unroll
+            raise SystemExit(f"--levers: unknown lever {lever!r} (base, nowall, batch=B)")
+        r = bench_batched(vehicle, gains, sc, b, 1, devices=devices)
         calls[lever] = r["call"]
         info[lever] = dict(batch=b, compile_s=r["compile_s"], times=[])
     finals = {}
@@ -272,7 +263,7 @@ def main(argv=None):
                     help="XLA CPU devices to shard the batch over (default 2, one per core; 1 = plain vmap)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     ap.add_argument("--levers", help="only compare throughput levers side by side, comma-separated, the first "
-                                     "the reference: base, unroll=U, nowall, batch=B (e.g. base,unroll=2,nowall)")
+                                     "the reference: base, nowall, batch=B (e.g. base,nowall,batch=4096)")
     ap.add_argument("--lever-rounds", type=int, default=5, help="alternating rounds for --levers (median)")
     args = ap.parse_args(argv)
     if args.levers:

@@ -39,11 +39,6 @@ def _constants(params) -> PlantConstants:
 #   duplicating) work across stages.  Alone it is slow (many tiny kernels),
 #   batched it is several times faster.  Measured in experiments/bench_rollout.py.
 
-#: Unroll factor of the batched layout's substep scan (read when the rollout is traced).  Measured side by
-#: side by ``experiments/bench_rollout.py --levers``; unrolling gives the same numbers.
-SUBSTEP_UNROLL = 1
-
-
 def _unpack(state: PlantState):
     return (tuple(state.eta[i] for i in range(6)), tuple(state.nu[i] for i in range(6)),
             tuple(state.flows[i] for i in range(7)))
@@ -157,6 +152,5 @@ def pipe_substeps(params: Vehicle | PlantConstants, state: PlantState, inputs: P
         c, rec = carry
         c, ends = _rk4_components(k, c, command, current, dt, wall)
         return (c, fold(rec, ends)), None
-    (comps, rec), _ = jax.lax.scan(body, (_unpack(state), no_contact(dtype)), None, length=n,
-                                   unroll=SUBSTEP_UNROLL)
+    (comps, rec), _ = jax.lax.scan(body, (_unpack(state), no_contact(dtype)), None, length=n)
     return _pack(comps), finish_record(rec)

@@ -357,27 +357,3 @@ def test_smooth_plant_gradient_is_finite_at_rest_and_matches_finite_differences(
           (float(final_z(2000.0, 0.152 + 1e-7)) - float(final_z(2000.0, 0.152 - 1e-7))) / 2e-7]
     np.testing.assert_allclose(g, fd, rtol=1e-5)
     assert g[0] < 0  # a stiffer wall pushes the hull back more (d y / d k ~ d dt^2 / 2 m)
-
-
-def test_unrolled_substep_scan_gives_the_same_bits(monkeypatch):
-    """The batched layout's substep scan unrolled (jaxauv.plant.SUBSTEP_UNROLL, a throughput knob) = not unrolled."""
-    import jaxauv.plant as plant_mod
-
-    v = jaxauv.paper_vehicle()
-    k = plant_constants(v)
-    w = wall_constants(make_wall(), 0.2, v)  # the 0.4 m pipe: the first state is thrown at its wall
-    eta = jnp.array([[0.0, 0.13, 0.0, 0.0, 0.0, 0.0], [0.0, -0.05, 0.02, 0.1, 0.05, 0.2]], v.mass.dtype)
-    nu = jnp.array([[0.05, 0.15, -0.05, 0.5, 0.1, 0.3], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]], v.mass.dtype)
-    inputs = PlantInput(flow_command=jnp.full(7, 1e-5, v.mass.dtype), current=jnp.array([-0.05, 0.0, 0.0], v.mass.dtype))
-
-    def run():
-        def one(e, n):
-            return pipe_substeps(k, plant_init(v, e, n), inputs, 0.01, 10, w, vectorised=True)
-        return jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(eta, nu))
-
-    base = run()
-    monkeypatch.setattr(plant_mod, "SUBSTEP_UNROLL", 2)
-    unrolled = run()
-    assert float(base[1].force[0]) > 0.1  # the first state touched the wall in this period
-    for a, b in zip(jax.tree.leaves(base), jax.tree.leaves(unrolled)):
-        np.testing.assert_array_equal(a, b)
