@@ -369,6 +369,21 @@ def test_resume_equals_uninterrupted_and_outputs(uninterrupted, study_files, cap
     assert all(os.path.getsize(p) > 0 for p in paths) and len(paths) == 7
 
 
+def test_worst_runs_rank_by_wall_severity_and_the_table_prints_null_figures(uninterrupted):
+    from jaxauv.robustness import report
+    from jaxauv.robustness.worst import severity
+
+    study, merged = uninterrupted
+    k = float(study.base.scenario.pipe.wall.stiffness)
+    sev = severity(study, merged.metrics)
+    np.testing.assert_allclose(sev, merged.column("peak_contact_force_n") / k - merged.column("min_wall_clearance_m"))
+    ranked = report.worst_indices(study, merged, 10)
+    assert ranked == [int(i) for i in np.argsort(-sev, kind="stable")]
+    summary = report.summarise(study, merged, engine="test")
+    summary["worst"][0]["metrics"]["min_wall_clearance_m"] = None  # a non-finite run's figure, as summary.json has it
+    table = report.format_table(summary)
+    assert f"run {ranked[0]}: peak contact force" in table and "clearance n/a m" in table
+
 def test_dask_local_cluster_survives_a_killed_worker_with_the_same_bits(uninterrupted, study_files):
     pytest.importorskip("distributed", reason="needs dask[distributed] (pip install 'jaxauv[dask]')")
     import signal
