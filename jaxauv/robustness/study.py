@@ -227,8 +227,9 @@ class Study:
                 z = np.concatenate([z, np.repeat(z[-1:], k - m)])
             x = jnp.asarray(to_si(self.spread, v), self.spec.dtype)
             z = jnp.asarray(z, jnp.int32)
-            if device is not None:
-                x, z = jax.device_put((x, z), device)
+            # always committed to a device: uncommitted inputs would be another cache entry of the same
+            # program (a second compile of the chunk function in the same process)
+            x, z = jax.device_put((x, z), jax.local_devices()[0] if device is None else device)
             metrics, signals = self._fn(x, z)
             outs_m.append(np.asarray(metrics)[:m])
             outs_s.append(np.asarray(signals)[:m])
