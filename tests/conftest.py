@@ -27,6 +27,17 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs",
                   float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 
+# The longest modules first: with two workers taking whole modules (-n 2 --dist loadfile), none of
+# them may start last and leave one core idle while it runs.
+HEAVY_FIRST = ("test_tune.py", "test_robustness.py", "test_files.py", "test_firmware.py", "test_simulate.py",
+               "test_sensors_loop.py", "test_hil_lockstep.py", "test_imu.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a module's own order is kept
+
+
 def pytest_sessionfinish(session, exitstatus):
     if _OWN_CACHE:
         shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
