@@ -210,9 +210,17 @@ def test_m3_image_fits(build_dir):
 
 @pytest.mark.parametrize("which", ["default", "alt"])
 def test_m3_golden_under_qemu(goldens, build_dir, which):
-    need("make", "arm-none-eabi-gcc", "qemu-system-arm")
-    r = make(f"BUILD={build_dir}", "m3-golden", f"GOLDEN={goldens[which]}")
+    """The golden vectors on the M3 build with the step's code in SRAM (M3_RAMFUNC=1: .ramfunc copied at
+    reset and reached through the linker's long-branch veneers), the layout the Due build always has."""
+    need("make", "arm-none-eabi-gcc", "arm-none-eabi-nm", "qemu-system-arm")
+    r = make(f"BUILD={build_dir}", "M3_RAMFUNC=1", "m3-golden", f"GOLDEN={goldens[which]}")
     print(which, r.stdout)
+    syms = subprocess.run(["arm-none-eabi-nm", str(build_dir / "m3" / "golden.elf")], capture_output=True,
+                          text=True, check=True).stdout
+    addr = {name: int(a, 16) for a, _, name in (line.split() for line in syms.splitlines() if line.count(" ") == 2)}
+    for f in ("est_step", "controller_step", "pid_step", "fw_sqrtf"):
+        assert 0x20000000 <= addr[f] < 0x20400000, f  # in the data SRAM, not the code memory at 0
+    assert addr["golden_main"] < 0x20000000
     assert _golden_result(r.stdout) == (2000, 0, 0), r.stdout + r.stderr
 
 
@@ -239,7 +247,10 @@ def test_m3_instructions_per_step(golden, build_dir):
                                        r.stdout).groups()]
     assert all(200 < x < 4000 for x in proto)
     assert both <= 16800  # the target, 200 us at 84 MHz
-    assert worst <= 19000  # a regression bound
+    assert worst <= 18700  # a regression bound (measured 18.5k)
+    # the worst step's own stages, from the same SysTick counts, partition it exactly
+    w = re.search(r"bench: worst step, tick (\d+):((?: \d+){10})", r.stdout)
+    assert w and sum(int(x) for x in w.group(2).split()) == worst
 
 
 def test_m3_link_and_gains_under_qemu(tmp_path, build_dir):

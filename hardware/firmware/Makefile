@@ -19,7 +19,10 @@ M3_FLAGS = -mcpu=cortex-m3 -mthumb -mfloat-abi=soft
 # -O3 (not -Os): 8 % fewer instructions per control step for 15 KB more flash (35.4 KB of the 64 KB budget)
 # (make m3-bench M3_OPT=-Os|-O2|-O3, make m3)
 M3_OPT ?= -O3
-CFLAGS_M3 = $(WARN) $(FPFLAGS) $(M3_FLAGS) $(M3_OPT) -ffunction-sections -fdata-sections -ffreestanding \
+# M3_RAMFUNC=1: the step's functions in SRAM (.ramfunc, copied at reset), as the Due build always has them
+# (make m3-golden|m3-bench M3_RAMFUNC=1 BUILD=another-dir)
+M3_RAMFUNC ?=
+CFLAGS_M3 = $(WARN) $(FPFLAGS) $(M3_FLAGS) $(M3_OPT) $(if $(M3_RAMFUNC),-DFW_RAMFUNC_SECTION) -ffunction-sections -fdata-sections -ffreestanding \
             $(INC) -Im3
 LDFLAGS_M3 = $(M3_FLAGS) -nostartfiles -specs=nano.specs -specs=nosys.specs -Wl,--gc-sections -Tm3/mps2_an385.ld
 

@@ -25,7 +25,7 @@ void controller_refresh(const ctl_params_t *p, ctl_state_t *s)
     s->finite_q2 = fw_isfinite(s->q2) && fw_isfinite(s->inv_q2);
 }
 
-void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, ctl_out_t *out)
+FW_RAMFUNC void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, ctl_out_t *out)
 {
     pid_in_t pin;
     int finite[FW_AXES];

@@ -10,7 +10,7 @@
  * and -st x + ct sf y + ct cf z.  Each row entry is the same product either way, so this is exact. */
 typedef struct { float cf, sf, ct, st, cp, sp; float y0, y1, y2, z0, z1, z2; } trig_t;
 
-static trig_t trig(const float a[3])
+FW_RAMFUNC static trig_t trig(const float a[3])
 {
     trig_t t;
     fw_sincos(a[0], &t.sf, &t.cf);
@@ -25,7 +25,7 @@ static trig_t trig(const float a[3])
     return t;
 }
 
-static void body_to_earth_yz(const trig_t *c, float x, float y, float z, float *ey, float *ez)
+FW_RAMFUNC static void body_to_earth_yz(const trig_t *c, float x, float y, float z, float *ey, float *ez)
 {
     *ey = (c->y0 * x + c->y1 * y) + c->y2 * z;
     *ez = (c->z0 * x + c->z1 * y) + c->z2 * z;
@@ -84,7 +84,7 @@ void est_refresh(const est_params_t *p, est_state_t *s)
  * of seven distinct values when written).  Non-negative floats order as their bit patterns, which
  * the M3 compares without soft-float calls. */
 #define CSWAP(i, j) do { uint32_t lo_ = a[i] < a[j] ? a[i] : a[j]; a[j] ^= a[i] ^ lo_; a[i] = lo_; } while (0)
-static float median7(const float v[FW_HAMPEL_WINDOW])
+FW_RAMFUNC static float median7(const float v[FW_HAMPEL_WINDOW])
 {
     uint32_t a[FW_HAMPEL_WINDOW];
     for (int i = 0; i < FW_HAMPEL_WINDOW; i++) a[i] = fw_bits(v[i]);
@@ -94,7 +94,7 @@ static float median7(const float v[FW_HAMPEL_WINDOW])
 }
 #undef CSWAP
 
-static void attitude_step(const est_params_t *p, est_state_t *s, float att[3], const float rates[3])
+FW_RAMFUNC static void attitude_step(const est_params_t *p, est_state_t *s, float att[3], const float rates[3])
 {
     float s_phi = s->att_sin[0], c_phi = s->att_cos[0], s_th = s->att_sin[1], c_th = s->att_cos[1];
     float pr = rates[0], q = rates[1], r = rates[2];
@@ -110,7 +110,7 @@ static void attitude_step(const est_params_t *p, est_state_t *s, float att[3], c
 }
 
 /* triangulate, three beams: circumcentre of the wall points rotated into earth axes */
-static int triangulate(const est_params_t *p, const est_state_t *s, const float ranges[FW_SONARS],
+FW_RAMFUNC static int triangulate(const est_params_t *p, const est_state_t *s, const float ranges[FW_SONARS],
                        const uint8_t ok[FW_SONARS], const trig_t *c, float offset[2])
 {
     /* a fix needs all three beams: without one the caller keeps the previous fix, and nothing else
@@ -150,19 +150,19 @@ static int triangulate(const est_params_t *p, const est_state_t *s, const float 
 }
 
 /* |x| < 2^127: x + x is exact and finite, and 0.5 (x + x) is x (zeros and subnormals too) */
-static inline int fw_doubles_exactly(float x) { return (fw_bits(x) & 0x7f800000u) < 0x7f000000u; }
+FW_RAMFUNC static inline int fw_doubles_exactly(float x) { return (fw_bits(x) & 0x7f800000u) < 0x7f000000u; }
 
 /* Without a fix JAX still computes x + 0 (z - x0) and P - 0 P, and v - (+-0) = v for a finite v that
  * is not a zero (for v = -0 it could be +0): the hold is exact for such entries.  |z|, |x0| < 2^126
  * keeps z - x0 finite, so the +0 gain times it is a zero. */
-static inline int fw_nonzero_finite(float v) { return (fw_bits(v) << 1) != 0 && fw_isfinite(v); }
-static inline int fw_below_2_126(float v) { return (fw_bits(v) & 0x7f800000u) < 0x7e800000u; }
+FW_RAMFUNC static inline int fw_nonzero_finite(float v) { return (fw_bits(v) << 1) != 0 && fw_isfinite(v); }
+FW_RAMFUNC static inline int fw_below_2_126(float v) { return (fw_bits(v) & 0x7f800000u) < 0x7e800000u; }
 
 /* one axis's gain and next prior covariance: a function of its covariance, the fix's validity and the
  * parameters only, so an axis with the same bits as the other takes the other's result */
 typedef struct { float g0, g1, P[2][2]; } kalman_cov_t;
 
-static void kalman_cov(const est_params_t *p, const est_state_t *s, int i, int ok, kalman_cov_t *o)
+FW_RAMFUNC static void kalman_cov(const est_params_t *p, const est_state_t *s, int i, int ok, kalman_cov_t *o)
 {
     const float (*P)[2] = s->kalman_cov[i];
     float n00, n01, n10, n11;
@@ -191,7 +191,7 @@ static void kalman_cov(const est_params_t *p, const est_state_t *s, int i, int o
     o->P[1][1] = p11 + s->k_qt[i];
 }
 
-static void kalman_step(const est_params_t *p, est_state_t *s, const float z[2], const float a[2], int ok,
+FW_RAMFUNC static void kalman_step(const est_params_t *p, est_state_t *s, const float z[2], const float a[2], int ok,
                         float position[2])
 {
     kalman_cov_t cov[2];
@@ -222,7 +222,7 @@ static void kalman_step(const est_params_t *p, est_state_t *s, const float z[2],
     }
 }
 
-void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out_t *out)
+FW_RAMFUNC void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out_t *out)
 {
     /* the IMU reads relative to its reset: add the declared start back */
     float att[3] = {in->attitude[0] + s->attitude0[0], in->attitude[1] + s->attitude0[1],

@@ -14,7 +14,7 @@ static const uint16_t sqrt_seed[48] = {
  * and one at 24, then exact +-1 corrections; the result rounds up when R - q^2 > q (sqrt(R) >= q + 1/2;
  * a root is never halfway).  Zero, subnormals, negatives, inf and NaN go to the library.  make unit
  * checks every float in [1, 4), which is every mantissa with both exponent parities. */
-float fw_sqrtf(float x)
+FW_RAMFUNC float fw_sqrtf(float x)
 {
     uint32_t u = fw_bits(x), e = u >> 23;
     if (e - 1u >= 254u) return sqrtf(x);
@@ -171,7 +171,7 @@ FW_INLINE int horner_stage(uint32_t *ss, int32_t *es, uint32_t *ms, int32_t er, 
     return eo >= 1 && eo <= 254;
 }
 
-void fw_sincos_poly(float r, float r2, float *s_out, float *c_out)
+FW_RAMFUNC void fw_sincos_poly(float r, float r2, float *s_out, float *c_out)
 {
     static const float sc[8] = FW_SIN_COEFFS, cc[9] = FW_COS_COEFFS;
     unpacked_t ur, ur2, s, c;

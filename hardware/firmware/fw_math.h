@@ -15,6 +15,17 @@
 /* the small helpers are always inlined: -Os would otherwise call them, at a call's cost each */
 #define FW_INLINE static inline __attribute__((always_inline))
 
+/* The control step's code in SRAM on the Due: the SAM3X fetches flash with wait states (the SAM core's
+ * start-up sets 4 at 84 MHz), its SRAM has none.  The SAM core's linker script puts input sections
+ * .ramfunc* in its .relocate output section (in SRAM, loaded from flash) and its reset handler copies
+ * that section before main.  FW_RAMFUNC_SECTION does the same for the QEMU board image (make
+ * M3_RAMFUNC=1), so the golden vectors and the bench can run the relocated code. */
+#if defined(ARDUINO_ARCH_SAM) || defined(FW_RAMFUNC_SECTION)
+#define FW_RAMFUNC __attribute__((section(".ramfunc")))
+#else
+#define FW_RAMFUNC
+#endif
+
 /* type punning through a union (defined behaviour in C11) */
 FW_INLINE uint32_t fw_bits(float x) { union { float f; uint32_t u; } v = {x}; return v.u; }
 
@@ -40,7 +51,7 @@ FW_INLINE int fw_ge(float a, float b) { return fw_le(b, a); }
 FW_INLINE int fw_eq(float a, float b) { return !fw_isnan(a) && !fw_isnan(b) && fw_key(a) == fw_key(b); }
 
 /* jnp.round: round half to even, on the bits (the sign of a zero result kept, as XLA keeps it) */
-static inline float fw_roundevenf(float x)
+FW_RAMFUNC static inline float fw_roundevenf(float x)
 {
     uint32_t u = fw_bits(x), a = u & 0x7fffffffu, sign = u & 0x80000000u;
     if (a >= 0x4b000000u) return x;                          /* |x| >= 2^23: whole already; inf, nan */
@@ -69,7 +80,7 @@ FW_INLINE float fw_reduce(float x, float k, float hi, float mid, float lo)
 }
 
 /* wrap_angle: a - 2 pi round(a / 2 pi) with the three-part Cody-Waite split of 4 * pi/2 */
-static inline float fw_wrap_angle(float a)
+FW_RAMFUNC static inline float fw_wrap_angle(float a)
 {
     /* |a| <= 3: a / 2 pi rounds to k = +-0 (|a * 0x1.45f306p-3| <= 0.478), so the result is a (+0 for -0),
      * without the multiply */
@@ -87,7 +98,7 @@ static inline float fw_wrap_angle(float a)
 
 /* the same polynomials in float32 operations, one library call each (the reference, and the
  * fallback of fw_sincos_poly) */
-static inline void fw_sincos_poly_float(float r, float r2, float *s_out, float *c_out)
+FW_RAMFUNC static inline void fw_sincos_poly_float(float r, float r2, float *s_out, float *c_out)
 {
     static const float sc[8] = FW_SIN_COEFFS, cc[9] = FW_COS_COEFFS;
     float s = sc[0];
@@ -105,7 +116,7 @@ float fw_test_mul(float a, float b); /* make unit only */
 float fw_test_add(float a, float b);
 
 /* sincos: one range reduction by pi/2 and the Taylor polynomials to r^15 / r^16 (Horner) */
-static inline void fw_sincos(float x, float *sin_out, float *cos_out)
+FW_RAMFUNC static inline void fw_sincos(float x, float *sin_out, float *cos_out)
 {
     /* |x| <= 0.78 (< pi/4): k rounds to +-0 (|x * 0x1.45f306p-1| <= 0.4966) and r is x (+0 for -0) */
     int small = (fw_bits(x) & 0x7fffffffu) <= 0x3f47ae14u;

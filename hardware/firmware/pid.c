@@ -19,7 +19,7 @@ void pid_refresh(const pid_params_t *p, pid_state_t *s)
     }
 }
 
-void pid_step(const pid_params_t *p, pid_state_t *s, const pid_in_t *in, pid_out_t *out)
+FW_RAMFUNC void pid_step(const pid_params_t *p, pid_state_t *s, const pid_in_t *in, pid_out_t *out)
 {
     for (int i = 0; i < FW_AXES; i++) {
         float e = in->error[i];

@@ -177,7 +177,7 @@ int golden_main(void)
     SYST_CVR = 0u;
     SYST_CSR = 5u; /* processor clock, no interrupt */
     uint64_t sum_e = 0, sum_c = 0, stage[FW_MARKS + 2] = {0};
-    uint32_t max_e = 0, max_c = 0, max_t = 0;
+    uint32_t max_e = 0, max_c = 0, max_t = 0, max_k = 0, now[FW_MARKS + 2], worst[FW_MARKS + 2] = {0};
     for (uint32_t k = 0; k < h.ticks; k++) {
         if (gv_read(fd, &r, sizeof r) != (long)sizeof r) gv_exit(2);
         est_in_t ein;
@@ -195,16 +195,17 @@ int golden_main(void)
          * each step's tail after its last mark */
         uint32_t prev = t0;
         for (int i = 0; i < FW_MARKS; i++) {
-            if (i == FW_MARK_CTL_PID) { stage[FW_MARKS] += since(prev, t1); prev = t1; }
-            stage[i] += since(prev, fw_marks[i]);
+            if (i == FW_MARK_CTL_PID) { now[FW_MARKS] = since(prev, t1); prev = t1; }
+            now[i] = since(prev, fw_marks[i]);
             prev = fw_marks[i];
         }
-        stage[FW_MARKS + 1] += since(prev, t2);
+        now[FW_MARKS + 1] = since(prev, t2);
+        for (int i = 0; i < FW_MARKS + 2; i++) stage[i] += now[i];
         sum_e += e;
         sum_c += c;
         if (e > max_e) max_e = e;
         if (c > max_c) max_c = c;
-        if (e + c > max_t) max_t = e + c;
+        if (e + c > max_t) { max_t = e + c; max_k = k; memcpy(worst, now, sizeof worst); }
     }
     char line[240], *p = line;
     uint32_t n = h.ticks;
@@ -223,6 +224,13 @@ int golden_main(void)
         "controller mixer", "estimator outputs", "controller sqrt+clip"};
     static const int order[FW_MARKS + 2] = {0, 1, 2, 3, 4, 8, 5, 6, 7, 9};
     for (int i = 0; i < FW_MARKS + 2; i++) print_stage(stage_names[order[i]], stage[order[i]], n);
+    /* where the worst step spends its instructions (one SysTick count is 40 of them) */
+    p = line;
+    p = put_s(p, "bench: worst step, tick ");
+    p = put_u(p, max_k);
+    p = put_s(p, ":");
+    for (int i = 0; i < FW_MARKS + 2; i++) { p = put_s(p, " "); p = put_u(p, worst[order[i]] * INSNS_PER_COUNT); }
+    print_line(line, p);
 
     uint32_t loop = per_call(0), piece[7];
     for (int i = 1; i < 8; i++) { uint32_t c = per_call(i); piece[i - 1] = c > loop ? c - loop : 0; }

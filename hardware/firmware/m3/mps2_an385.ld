@@ -25,6 +25,7 @@ SECTIONS
     _data_load = LOADADDR(.data);
     .data : {
         _data_start = .;
+        *(.ramfunc*)   /* the control step's code with make M3_RAMFUNC=1, as the Due's core places it */
         *(.data*)
         . = ALIGN(4);
         _data_end = .;
