@@ -109,6 +109,77 @@ FW_RAMFUNC static void attitude_step(const est_params_t *p, est_state_t *s, floa
     for (int i = 0; i < 3; i++) s->attitude[i] = att[i];
 }
 
+/* The triangle of triangulate below on unpacked floats, for beams mounted at x = 0 (its shortcut): the
+ * same operations on the same operands in the same order, each rounded as IEEE does (fw_mul_u,
+ * fw_add_u; a - b is a + (-b), exact negation), the two divisions in floats.  -1 sends the caller to
+ * the float operations: some operand or result is not a normal float (a zero, a subnormal, an
+ * overflow), which that path handles; 0 and 1 are triangulate's answer. */
+typedef fw_unpacked_t u_t;
+FW_INLINE u_t u_neg(u_t a) { a.sign ^= 1u; return a; }
+#define U_LOAD(dst, x) do { if (!fw_unpack((x), &(dst))) return -1; } while (0)
+#define U_MUL(o, a, b) do { if (!fw_mul_u(&(a), &(b), &(o))) return -1; } while (0)
+#define U_ADD(o, a, b) do { if (!fw_add_u(&(a), &(b), &(o))) return -1; } while (0)
+#define U_SUB(o, a, b) do { u_t nb_ = u_neg(b); U_ADD(o, a, nb_); } while (0)
+FW_RAMFUNC static int triangle_u(const est_params_t *p, const est_state_t *s, const float ranges[FW_SONARS],
+                                 const trig_t *c, float offset[2])
+{
+    u_t y1, y2, z1, z2, py[FW_SONARS], pz[FW_SONARS];
+    U_LOAD(y1, c->y1); U_LOAD(y2, c->y2); U_LOAD(z1, c->z1); U_LOAD(z2, c->z2);
+    for (int j = 0; j < FW_SONARS; j++) {
+        u_t r, bc, bs, my, mz, t, by, bz, vy, vz;
+        U_LOAD(r, ranges[j]); U_LOAD(bc, s->beam_cos[j]); U_LOAD(bs, s->beam_sin[j]);
+        U_LOAD(my, p->mounts[3 * j + 1]); U_LOAD(mz, p->mounts[3 * j + 2]);
+        U_MUL(t, r, bc); U_ADD(by, my, t);          /* by = my + r cos */
+        bs = u_neg(bs);
+        U_MUL(t, r, bs); U_ADD(bz, mz, t);          /* bz = mz + r (-sin) */
+        U_MUL(vy, y1, by); U_MUL(vz, z1, by);       /* normal, so not zeros: +-0 (0 mx) + v = v */
+        U_MUL(t, y2, bz); U_ADD(py[j], vy, t);
+        U_MUL(t, z2, bz); U_ADD(pz[j], vz, t);
+    }
+    u_t b0, b1, c0, c1, d0, d1, t0, t1, t2, t3, sides2, cross;
+    U_SUB(b0, py[1], py[0]); U_SUB(b1, pz[1], pz[0]);
+    U_SUB(c0, py[2], py[0]); U_SUB(c1, pz[2], pz[0]);
+    U_SUB(d0, c0, b0); U_SUB(d1, c1, b1);
+    U_MUL(t0, b0, b0); U_MUL(t1, b1, b1); U_ADD(t2, t0, t1);
+    U_MUL(t0, c0, c0); U_MUL(t1, c1, c1); U_ADD(t3, t0, t1);
+    U_ADD(sides2, t2, t3);
+    U_MUL(t0, d0, d0); U_MUL(t1, d1, d1); U_ADD(t2, t0, t1);
+    U_ADD(sides2, sides2, t2);                      /* > 0: a normal square sum */
+    U_MUL(t0, b0, c1); U_MUL(t1, b1, c0); U_SUB(cross, t0, t1);
+    u_t k, two, num, den;
+    U_LOAD(k, TWO_SQRT3);
+    u_t across = cross;
+    across.sign = 0u;
+    U_MUL(t0, k, across);
+    float quality = fw_pack(&t0) / fw_pack(&sides2);
+    if (!fw_ge(quality, p->min_quality)) return 0;
+    U_MUL(t0, c0, d0); U_MUL(t1, c1, d1); U_ADD(num, t0, t1);   /* c0 (c0 - b0) + c1 (c1 - b1) */
+    U_LOAD(two, 2.0f);
+    U_MUL(den, two, cross);
+    float l1f = fw_pack(&num) / fw_pack(&den);
+    /* the fix's last four operations: unpacked when l1 is normal, else in floats on the same values */
+    u_t l1, half, hb0, hb1, ey, ez, cy, cz;
+    if (fw_unpack(l1f, &l1)) {
+        U_LOAD(half, 0.5f);
+        U_MUL(hb0, half, b0); U_ADD(ey, py[0], hb0);
+        U_MUL(hb1, half, b1); U_ADD(ez, pz[0], hb1);
+        u_t nb1 = u_neg(b1);
+        U_MUL(t0, l1, nb1); U_ADD(cy, ey, t0);
+        U_MUL(t1, l1, b0); U_ADD(cz, ez, t1);
+        offset[0] = -fw_pack(&cy);
+        offset[1] = -fw_pack(&cz);
+    } else {
+        float fb0 = fw_pack(&b0), fb1 = fw_pack(&b1);
+        offset[0] = -((fw_pack(&py[0]) + 0.5f * fb0) + l1f * (-fb1));
+        offset[1] = -((fw_pack(&pz[0]) + 0.5f * fb1) + l1f * fb0);
+    }
+    return 1;
+}
+#undef U_LOAD
+#undef U_MUL
+#undef U_ADD
+#undef U_SUB
+
 /* triangulate, three beams: circumcentre of the wall points rotated into earth axes */
 FW_RAMFUNC static int triangulate(const est_params_t *p, const est_state_t *s, const float ranges[FW_SONARS],
                        const uint8_t ok[FW_SONARS], const trig_t *c, float offset[2])
@@ -118,6 +189,11 @@ FW_RAMFUNC static int triangulate(const est_params_t *p, const est_state_t *s, c
     for (int j = 0; j < FW_SONARS; j++) {
         float x = ranges[j];
         if (!(fw_isfinite(x) && fw_ge(x, p->min_range) && fw_le(x, p->max_range) && ok[j])) return 0;
+    }
+    if (fw_isfinite(c->y0) && fw_isfinite(c->z0) && ((fw_bits(p->mounts[0]) | fw_bits(p->mounts[3])
+                                                      | fw_bits(p->mounts[6])) << 1) == 0) {
+        int k = triangle_u(p, s, ranges, c, offset);
+        if (k >= 0) return k;
     }
     float py[FW_SONARS], pz[FW_SONARS];
     for (int j = 0; j < FW_SONARS; j++) {

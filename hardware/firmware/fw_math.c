@@ -44,87 +44,6 @@ float fw_sqrtf_libm(float x) { return sqrtf(x); }
  * or a NaN anywhere (an underflow, say) and the polynomials are evaluated by float operations instead.
  * make unit compares both with the hardware's float32 arithmetic. */
 
-/* a normal float: sign, biased exponent 1..254, mantissa with its implicit bit in [2^23, 2^24) */
-typedef struct { uint32_t sign; int32_t exp; uint32_t mant; } unpacked_t;
-
-FW_INLINE int unpack(float x, unpacked_t *u)
-{
-    uint32_t b = fw_bits(x);
-    u->sign = b >> 31;
-    u->exp = (int32_t)((b >> 23) & 0xffu);
-    u->mant = (b & 0x7fffffu) | 0x800000u;
-    return u->exp >= 1 && u->exp <= 254;
-}
-
-FW_INLINE float pack(const unpacked_t *u)
-{
-    return fw_from_bits((u->sign << 31) | ((uint32_t)u->exp << 23) | (u->mant & 0x7fffffu));
-}
-
-/* m (24 bits) plus the dropped part rest, out of a weight whose half is half: round to nearest, ties to
- * even; a carry to 2^24 renormalises */
-FW_INLINE void round_even(uint32_t *m, int32_t *e, uint32_t rest, uint32_t half)
-{
-    if (rest > half || (rest == half && (*m & 1u))) {
-        if (++*m == 0x1000000u) { *m = 0x800000u; ++*e; }
-    }
-}
-
-/* o = a b; 0 when the result is not a normal float */
-FW_INLINE int mul_u(const unpacked_t *a, const unpacked_t *b, unpacked_t *o)
-{
-    uint64_t p = (uint64_t)a->mant * b->mant; /* [2^46, 2^48) */
-    uint32_t hi = (uint32_t)(p >> 32), lo = (uint32_t)p, m;
-    int32_t e = a->exp + b->exp - 127;
-    if (hi & 0x8000u) {
-        m = (hi << 8) | (lo >> 24);
-        e++;
-        round_even(&m, &e, lo & 0xffffffu, 0x800000u);
-    } else {
-        m = (hi << 9) | (lo >> 23);
-        round_even(&m, &e, lo & 0x7fffffu, 0x400000u);
-    }
-    o->sign = a->sign ^ b->sign;
-    o->exp = e;
-    o->mant = m;
-    return e >= 1 && e <= 254;
-}
-
-/* o = a + b; 0 when the result is not a normal float (an exact zero included) */
-FW_INLINE int add_u(const unpacked_t *x, const unpacked_t *y, unpacked_t *o)
-{
-    const unpacked_t *a = x, *b = y;
-    if (a->exp < b->exp || (a->exp == b->exp && a->mant < b->mant)) { a = y; b = x; } /* |a| >= |b| */
-    uint32_t d = (uint32_t)(a->exp - b->exp);
-    /* three more bits: guard, round and sticky (whatever b loses in the alignment, folded into bit 0) */
-    uint32_t A = a->mant << 3, B;
-    if (d >= 27u) {
-        B = 1u;
-    } else {
-        uint32_t bb = b->mant << 3;
-        B = bb >> d;
-        if (bb & ((1u << d) - 1u)) B |= 1u;
-    }
-    int32_t e = a->exp;
-    uint32_t M;
-    if (a->sign == b->sign) {
-        M = A + B; /* < 2^28 */
-        if (M >> 27) { M = (M >> 1) | (M & 1u); e++; }
-    } else {
-        M = A - B; /* >= 0; a sticky bit only when d >= 4, and then at most one bit of normalisation */
-        if (M == 0u) return 0;
-        int lz = __builtin_clz(M) - 5; /* bring the leading one to bit 26 */
-        M <<= lz;
-        e -= lz;
-    }
-    uint32_t m = M >> 3;
-    round_even(&m, &e, M & 7u, 4u);
-    o->sign = a->sign;
-    o->exp = e;
-    o->mant = m;
-    return e >= 1 && e <= 254;
-}
-
 /* One Horner stage s = s r2 + k on scalars (s's sign, exponent and mantissa; r2 > 0 as exponent and
  * mantissa; k a constant's bits), for the polynomials' case of a normal product smaller than k in
  * magnitude: k is then the larger addend (no swap) and the sum cannot be a zero.  0 otherwise. */
@@ -136,10 +55,10 @@ FW_INLINE int horner_stage(uint32_t *ss, int32_t *es, uint32_t *ms, int32_t er, 
     if (hi & 0x8000u) {
         m = (hi << 8) | (lo >> 24);
         e++;
-        round_even(&m, &e, lo & 0xffffffu, 0x800000u);
+        fw_round_even(&m, &e, lo & 0xffffffu, 0x800000u);
     } else {
         m = (hi << 9) | (lo >> 23);
-        round_even(&m, &e, lo & 0x7fffffu, 0x400000u);
+        fw_round_even(&m, &e, lo & 0x7fffffu, 0x400000u);
     }
     uint32_t sk = k >> 31, mk = (k & 0x7fffffu) | 0x800000u;
     int32_t ek = (int32_t)((k >> 23) & 0xffu);
@@ -164,7 +83,7 @@ FW_INLINE int horner_stage(uint32_t *ss, int32_t *es, uint32_t *ms, int32_t er, 
         eo -= lz;
     }
     uint32_t mo = M >> 3;
-    round_even(&mo, &eo, M & 7u, 4u);
+    fw_round_even(&mo, &eo, M & 7u, 4u);
     *ss = sk;
     *es = eo;
     *ms = mo;
@@ -174,15 +93,15 @@ FW_INLINE int horner_stage(uint32_t *ss, int32_t *es, uint32_t *ms, int32_t er, 
 FW_RAMFUNC void fw_sincos_poly(float r, float r2, float *s_out, float *c_out)
 {
     static const float sc[8] = FW_SIN_COEFFS, cc[9] = FW_COS_COEFFS;
-    unpacked_t ur, ur2, s, c;
-    if (!(unpack(r, &ur) & unpack(r2, &ur2))) goto floats;
+    fw_unpacked_t ur, ur2, s, c;
+    if (!(fw_unpack(r, &ur) & fw_unpack(r2, &ur2))) goto floats;
     uint32_t ss = fw_bits(sc[0]) >> 31, ms = (fw_bits(sc[0]) & 0x7fffffu) | 0x800000u;
     int32_t es = (int32_t)((fw_bits(sc[0]) >> 23) & 0xffu);
 #pragma GCC unroll 8
     for (int i = 1; i < 8; i++)
         if (!horner_stage(&ss, &es, &ms, ur2.exp, ur2.mant, fw_bits(sc[i]))) goto floats;
-    unpacked_t t = {ss, es, ms};
-    if (!mul_u(&ur, &t, &s)) goto floats;
+    fw_unpacked_t t = {ss, es, ms};
+    if (!fw_mul_u(&ur, &t, &s)) goto floats;
     uint32_t cs = fw_bits(cc[0]) >> 31, mc = (fw_bits(cc[0]) & 0x7fffffu) | 0x800000u;
     int32_t ec = (int32_t)((fw_bits(cc[0]) >> 23) & 0xffu);
 #pragma GCC unroll 9
@@ -191,8 +110,8 @@ FW_RAMFUNC void fw_sincos_poly(float r, float r2, float *s_out, float *c_out)
     c.sign = cs;
     c.exp = ec;
     c.mant = mc;
-    *s_out = pack(&s);
-    *c_out = pack(&c);
+    *s_out = fw_pack(&s);
+    *c_out = fw_pack(&c);
     return;
 floats:
     fw_sincos_poly_float(r, r2, s_out, c_out);
@@ -201,14 +120,14 @@ floats:
 /* for make unit: the unpacked multiply and add on two floats, or NaN where they would fall back */
 float fw_test_mul(float a, float b)
 {
-    unpacked_t ua, ub, o;
-    if (!unpack(a, &ua) || !unpack(b, &ub) || !mul_u(&ua, &ub, &o)) return fw_from_bits(0x7fc00000u);
-    return pack(&o);
+    fw_unpacked_t ua, ub, o;
+    if (!fw_unpack(a, &ua) || !fw_unpack(b, &ub) || !fw_mul_u(&ua, &ub, &o)) return fw_from_bits(0x7fc00000u);
+    return fw_pack(&o);
 }
 
 float fw_test_add(float a, float b)
 {
-    unpacked_t ua, ub, o;
-    if (!unpack(a, &ua) || !unpack(b, &ub) || !add_u(&ua, &ub, &o)) return fw_from_bits(0x7fc00000u);
-    return pack(&o);
+    fw_unpacked_t ua, ub, o;
+    if (!fw_unpack(a, &ua) || !fw_unpack(b, &ub) || !fw_add_u(&ua, &ub, &o)) return fw_from_bits(0x7fc00000u);
+    return fw_pack(&o);
 }

@@ -111,6 +111,89 @@ FW_RAMFUNC static inline void fw_sincos_poly_float(float r, float r2, float *s_o
 
 /* fw_math.c: the same on unpacked floats (IEEE round to nearest even for each multiply and add),
  * falling back to fw_sincos_poly_float wherever an operand or result is not a normal number */
+/* Unpacked float arithmetic (the sincos polynomials and the triangle use it): each multiply and add
+ * rounded to nearest even as IEEE does, on normal operands; make unit checks it against the hardware. */
+/* a normal float: sign, biased exponent 1..254, mantissa with its implicit bit in [2^23, 2^24) */
+typedef struct { uint32_t sign; int32_t exp; uint32_t mant; } fw_unpacked_t;
+
+FW_INLINE int fw_unpack(float x, fw_unpacked_t *u)
+{
+    uint32_t b = fw_bits(x);
+    u->sign = b >> 31;
+    u->exp = (int32_t)((b >> 23) & 0xffu);
+    u->mant = (b & 0x7fffffu) | 0x800000u;
+    return u->exp >= 1 && u->exp <= 254;
+}
+
+FW_INLINE float fw_pack(const fw_unpacked_t *u)
+{
+    return fw_from_bits((u->sign << 31) | ((uint32_t)u->exp << 23) | (u->mant & 0x7fffffu));
+}
+
+/* m (24 bits) plus the dropped part rest, out of a weight whose half is half: round to nearest, ties to
+ * even; a carry to 2^24 renormalises */
+FW_INLINE void fw_round_even(uint32_t *m, int32_t *e, uint32_t rest, uint32_t half)
+{
+    if (rest > half || (rest == half && (*m & 1u))) {
+        if (++*m == 0x1000000u) { *m = 0x800000u; ++*e; }
+    }
+}
+
+/* o = a b; 0 when the result is not a normal float */
+FW_INLINE int fw_mul_u(const fw_unpacked_t *a, const fw_unpacked_t *b, fw_unpacked_t *o)
+{
+    uint64_t p = (uint64_t)a->mant * b->mant; /* [2^46, 2^48) */
+    uint32_t hi = (uint32_t)(p >> 32), lo = (uint32_t)p, m;
+    int32_t e = a->exp + b->exp - 127;
+    if (hi & 0x8000u) {
+        m = (hi << 8) | (lo >> 24);
+        e++;
+        fw_round_even(&m, &e, lo & 0xffffffu, 0x800000u);
+    } else {
+        m = (hi << 9) | (lo >> 23);
+        fw_round_even(&m, &e, lo & 0x7fffffu, 0x400000u);
+    }
+    o->sign = a->sign ^ b->sign;
+    o->exp = e;
+    o->mant = m;
+    return e >= 1 && e <= 254;
+}
+
+/* o = a + b; 0 when the result is not a normal float (an exact zero included) */
+FW_INLINE int fw_add_u(const fw_unpacked_t *x, const fw_unpacked_t *y, fw_unpacked_t *o)
+{
+    const fw_unpacked_t *a = x, *b = y;
+    if (a->exp < b->exp || (a->exp == b->exp && a->mant < b->mant)) { a = y; b = x; } /* |a| >= |b| */
+    uint32_t d = (uint32_t)(a->exp - b->exp);
+    /* three more bits: guard, round and sticky (whatever b loses in the alignment, folded into bit 0) */
+    uint32_t A = a->mant << 3, B;
+    if (d >= 27u) {
+        B = 1u;
+    } else {
+        uint32_t bb = b->mant << 3;
+        B = bb >> d;
+        if (bb & ((1u << d) - 1u)) B |= 1u;
+    }
+    int32_t e = a->exp;
+    uint32_t M;
+    if (a->sign == b->sign) {
+        M = A + B; /* < 2^28 */
+        if (M >> 27) { M = (M >> 1) | (M & 1u); e++; }
+    } else {
+        M = A - B; /* >= 0; a sticky bit only when d >= 4, and then at most one bit of normalisation */
+        if (M == 0u) return 0;
+        int lz = __builtin_clz(M) - 5; /* bring the leading one to bit 26 */
+        M <<= lz;
+        e -= lz;
+    }
+    uint32_t m = M >> 3;
+    fw_round_even(&m, &e, M & 7u, 4u);
+    o->sign = a->sign;
+    o->exp = e;
+    o->mant = m;
+    return e >= 1 && e <= 254;
+}
+
 void fw_sincos_poly(float r, float r2, float *s_out, float *c_out);
 float fw_test_mul(float a, float b); /* make unit only */
 float fw_test_add(float a, float b);
