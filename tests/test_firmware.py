@@ -227,7 +227,7 @@ def test_m3_golden_under_qemu(goldens, build_dir, which):
 def test_m3_instructions_per_step(golden, build_dir):
     """Instructions per estimator + controller step on the M3 (QEMU -icount, deterministic): the stages
     partition the step, fw_sqrtf beats newlib's, and regression bounds just above the measured figures
-    (16.6k mean, 18.5k worst at -O3): the mean within the issue's 16.8k (200 us at 84 MHz, one
+    (16.2k mean, 18.1k worst at -O3): the mean within the issue's 16.8k (200 us at 84 MHz, one
     instruction a cycle), the worst step not."""
     need("make", "arm-none-eabi-gcc", "qemu-system-arm")
     r = make(f"BUILD={build_dir}", "m3-bench", f"GOLDEN={golden}")
@@ -247,7 +247,7 @@ def test_m3_instructions_per_step(golden, build_dir):
                                        r.stdout).groups()]
     assert all(200 < x < 4000 for x in proto)
     assert both <= 16800  # the target, 200 us at 84 MHz
-    assert worst <= 18700  # a regression bound (measured 18.5k)
+    assert worst <= 18300  # a regression bound (measured 18.12k)
     # the worst step's own stages, from the same SysTick counts, partition it exactly
     w = re.search(r"bench: worst step, tick (\d+):((?: \d+){10})", r.stdout)
     assert w and sum(int(x) for x in w.group(2).split()) == worst

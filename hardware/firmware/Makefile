@@ -16,7 +16,7 @@ FPFLAGS = -ffp-contract=off -fno-math-errno -fno-fast-math
 INC = -I$(GAINS_DIR) -I. -Iinclude -Itest
 CFLAGS_HOST = $(WARN) $(FPFLAGS) -O2 $(INC)
 M3_FLAGS = -mcpu=cortex-m3 -mthumb -mfloat-abi=soft
-# -O3 (not -Os): 8 % fewer instructions per control step for 15 KB more flash (35.4 KB of the 64 KB budget)
+# -O3 (not -Os): 7.5 % fewer instructions per control step for 16 KB more flash (43.5 KB of the 64 KB budget)
 # (make m3-bench M3_OPT=-Os|-O2|-O3, make m3)
 M3_OPT ?= -O3
 # M3_RAMFUNC=1: the step's functions in SRAM (.ramfunc, copied at reset), as the Due build always has them
