@@ -62,7 +62,7 @@ $(BUILD)/host/golden_replay: $(GOLDEN_SRC) test/golden_io_host.c $(HEADERS)
 
 $(BUILD)/host/unit_tests: $(APP_SRC:app.c=) test/unit_tests.c $(HEADERS)
 	@mkdir -p $(dir $@)
-	$(CC) $(CFLAGS_HOST) -o $@ $(CORE) failsafe.c gains_store.c protocol.c test/unit_tests.c -lm
+	$(CC) $(CFLAGS_HOST) -DFW_UNIT_TESTS -o $@ $(CORE) failsafe.c gains_store.c protocol.c test/unit_tests.c -lm
 
 unit: $(BUILD)/host/unit_tests
 	$(BUILD)/host/unit_tests

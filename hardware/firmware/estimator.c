@@ -109,6 +109,15 @@ FW_RAMFUNC static void attitude_step(const est_params_t *p, est_state_t *s, floa
     for (int i = 0; i < 3; i++) s->attitude[i] = att[i];
 }
 
+#ifdef FW_UNIT_TESTS
+static int no_unpacked;     /* make unit: the float path alone, to compare with */
+static float last_quality; /* and the quality either path formed */
+#define TEST_QUALITY(q) (last_quality = (q))
+#else
+#define no_unpacked 0
+#define TEST_QUALITY(q) ((void)0)
+#endif
+
 /* The triangle of triangulate below on unpacked floats, for beams mounted at x = 0 (its shortcut): the
  * same operations on the same operands in the same order, each rounded as IEEE does (fw_mul_u,
  * fw_add_u; a - b is a + (-b), exact negation), the two divisions in floats.  -1 sends the caller to
@@ -152,6 +161,7 @@ FW_RAMFUNC static int triangle_u(const est_params_t *p, const est_state_t *s, co
     across.sign = 0u;
     U_MUL(t0, k, across);
     float quality = fw_pack(&t0) / fw_pack(&sides2);
+    TEST_QUALITY(quality);
     if (!fw_ge(quality, p->min_quality)) return 0;
     U_MUL(t0, c0, d0); U_MUL(t1, c1, d1); U_ADD(num, t0, t1);   /* c0 (c0 - b0) + c1 (c1 - b1) */
     U_LOAD(two, 2.0f);
@@ -190,7 +200,7 @@ FW_RAMFUNC static int triangulate(const est_params_t *p, const est_state_t *s, c
         float x = ranges[j];
         if (!(fw_isfinite(x) && fw_ge(x, p->min_range) && fw_le(x, p->max_range) && ok[j])) return 0;
     }
-    if (fw_isfinite(c->y0) && fw_isfinite(c->z0) && ((fw_bits(p->mounts[0]) | fw_bits(p->mounts[3])
+    if (!no_unpacked && fw_isfinite(c->y0) && fw_isfinite(c->z0) && ((fw_bits(p->mounts[0]) | fw_bits(p->mounts[3])
                                                       | fw_bits(p->mounts[6])) << 1) == 0) {
         int k = triangle_u(p, s, ranges, c, offset);
         if (k >= 0) return k;
@@ -216,6 +226,7 @@ FW_RAMFUNC static int triangulate(const est_params_t *p, const est_state_t *s, c
     float sides2 = ((b0 * b0 + b1 * b1) + (c0 * c0 + c1 * c1)) + (d0 * d0 + d1 * d1);
     float cross = b0 * c1 - b1 * c0;
     float quality = TWO_SQRT3 * fw_absf(cross) / (fw_gt(sides2, 0.0f) ? sides2 : 1.0f);
+    TEST_QUALITY(quality);
     if (!fw_ge(quality, p->min_quality)) return 0;
     float l1 = (c0 * (c0 - b0) + c1 * (c1 - b1)) / (2.0f * cross);
     float cy = (py[0] + 0.5f * b0) + l1 * (-b1);
@@ -224,6 +235,23 @@ FW_RAMFUNC static int triangulate(const est_params_t *p, const est_state_t *s, c
     offset[1] = -cz;
     return 1;
 }
+
+#ifdef FW_UNIT_TESTS
+int est_test_triangulate(const est_params_t *p, const est_state_t *s, const float ranges[FW_SONARS],
+                         const float att[3], int unpacked, float offset[2], int *unpacked_answered,
+                         float *quality)
+{
+    static const uint8_t ok[FW_SONARS] = {1, 1, 1};
+    trig_t c = trig(att);
+    float scratch[2];
+    *unpacked_answered = triangle_u(p, s, ranges, &c, scratch) >= 0;
+    no_unpacked = !unpacked;
+    int k = triangulate(p, s, ranges, ok, &c, offset);
+    no_unpacked = 0;
+    *quality = last_quality;
+    return k;
+}
+#endif
 
 /* |x| < 2^127: x + x is exact and finite, and 0.5 (x + x) is x (zeros and subnormals too) */
 FW_RAMFUNC static inline int fw_doubles_exactly(float x) { return (fw_bits(x) & 0x7f800000u) < 0x7f000000u; }

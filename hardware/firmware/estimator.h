@@ -84,4 +84,12 @@ void est_init(const est_params_t *p, est_state_t *s, const est_start_t *start);
 void est_refresh(const est_params_t *p, est_state_t *s);
 void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out_t *out);
 
+#ifdef FW_UNIT_TESTS
+/* make unit: triangulate (all beams valid) at attitude att, with or without its unpacked path; its quality; whether
+ * that path answered (rather than sending the triangle to float operations) */
+int est_test_triangulate(const est_params_t *p, const est_state_t *s, const float ranges[FW_SONARS],
+                         const float att[3], int unpacked, float offset[2], int *unpacked_answered,
+                         float *quality);
+#endif
+
 #endif

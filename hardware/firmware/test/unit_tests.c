@@ -6,6 +6,7 @@
 #include <string.h>
 
 #include "controller.h"
+#include "estimator.h"
 #include "fw_math.h"
 #include "failsafe.h"
 #include "gains_store.h"
@@ -192,6 +193,43 @@ static void test_unpacked_arithmetic(void)
     CHECK(bad_poly == 0);
 }
 
+/* the triangle on unpacked floats against the float path: random ranges and attitudes, the default
+ * scenario's beams (x = 0 mounts), a beam a hair off the others' line and equal ranges among them */
+static void test_unpacked_triangle(void)
+{
+    est_params_t p;
+    memset(&p, 0, sizeof p);
+    const float angles[FW_SONARS] = {0x1.921fb6p+0f, 0x1.f6a7a2p+1f, 0x1.5fdbbep+2f};
+    const float mounts[3 * FW_SONARS] = {0.0f, 0x1.c3d09ep-59f, -0x1.99999ap-5f, 0.0f, -0x1.21a186p-5f,
+                                         0x1.21a186p-5f, -0.0f, 0x1.21a186p-5f, 0x1.21a186p-5f};
+    memcpy(p.angles, angles, sizeof angles);
+    memcpy(p.mounts, mounts, sizeof mounts);
+    p.min_range = 0.02f;
+    p.max_range = 2.0f;
+    p.min_quality = 0.05f;
+    p.kalman_period = 0.1f;
+    est_state_t s;
+    memset(&s, 0, sizeof s);
+    est_refresh(&p, &s);
+    long bad = 0, answered = 0, fixes = 0, n = 200000;
+    for (long i = 0; i < n; i++) {
+        float r[FW_SONARS], att[3], o0[2] = {0}, o1[2] = {0};
+        for (int j = 0; j < FW_SONARS; j++) r[j] = 0.02f + 0.6f * (float)(rng() & 0xffffffu) / 16777216.0f;
+        if ((i & 15) == 1) r[1] = r[0];
+        if ((i & 15) == 2) r[2] = r[1] = r[0];
+        for (int k = 0; k < 3; k++) att[k] = ((float)(rng() & 0xffffffu) / 16777216.0f - 0.5f) * (k == 2 ? 6.0f : 1.0f);
+        if ((i & 7) == 3) att[0] = att[1] = att[2] = 0.0f; /* zero rotation entries */
+        float q0, q1;
+        int took, k0 = est_test_triangulate(&p, &s, r, att, 1, o0, &took, &q0);
+        int k1 = est_test_triangulate(&p, &s, r, att, 0, o1, &took, &q1);
+        answered += took;
+        fixes += k0;
+        bad += k0 != k1 || !same_bits(q0, q1) || (k0 && (!same_bits(o0[0], o1[0]) || !same_bits(o0[1], o1[1])));
+    }
+    printf("unit: unpacked triangle: %ld of %ld answered unpacked, %ld fixes, %ld differences\n", answered, n, fixes, bad);
+    CHECK(bad == 0 && answered > n / 2 && fixes > n / 4 && answered < n);
+}
+
 static void test_angle_shortcuts(void)
 {
     int bad = 0;
@@ -262,6 +300,7 @@ int main(void)
     test_math();
     test_angle_shortcuts();
     test_unpacked_arithmetic();
+    test_unpacked_triangle();
     test_failsafe();
     test_gains_store();
     test_framing();
