@@ -10,7 +10,7 @@
  * and -st x + ct sf y + ct cf z.  Each row entry is the same product either way, so this is exact. */
 typedef struct { float cf, sf, ct, st, cp, sp; float y0, y1, y2, z0, z1, z2; } trig_t;
 
-static trig_t trig(const float a[3])
+FW_RAMFUNC static trig_t trig(const float a[3])
 {
     trig_t t;
     fw_sincos(a[0], &t.sf, &t.cf);
@@ -25,7 +25,7 @@ static trig_t trig(const float a[3])
     return t;
 }
 
-static void body_to_earth_yz(const trig_t *c, float x, float y, float z, float *ey, float *ez)
+FW_RAMFUNC static void body_to_earth_yz(const trig_t *c, float x, float y, float z, float *ey, float *ez)
 {
     *ey = (c->y0 * x + c->y1 * y) + c->y2 * z;
     *ez = (c->z0 * x + c->z1 * y) + c->z2 * z;
@@ -84,7 +84,7 @@ void est_refresh(const est_params_t *p, est_state_t *s)
  * of seven distinct values when written).  Non-negative floats order as their bit patterns, which
  * the M3 compares without soft-float calls. */
 #define CSWAP(i, j) do { uint32_t lo_ = a[i] < a[j] ? a[i] : a[j]; a[j] ^= a[i] ^ lo_; a[i] = lo_; } while (0)
-static float median7(const float v[FW_HAMPEL_WINDOW])
+FW_RAMFUNC static float median7(const float v[FW_HAMPEL_WINDOW])
 {
     uint32_t a[FW_HAMPEL_WINDOW];
     for (int i = 0; i < FW_HAMPEL_WINDOW; i++) a[i] = fw_bits(v[i]);
@@ -94,7 +94,7 @@ static float median7(const float v[FW_HAMPEL_WINDOW])
 }
 #undef CSWAP
 
-static void attitude_step(const est_params_t *p, est_state_t *s, float att[3], const float rates[3])
+FW_RAMFUNC static void attitude_step(const est_params_t *p, est_state_t *s, float att[3], const float rates[3])
 {
     float s_phi = s->att_sin[0], c_phi = s->att_cos[0], s_th = s->att_sin[1], c_th = s->att_cos[1];
     float pr = rates[0], q = rates[1], r = rates[2];
@@ -109,8 +109,89 @@ static void attitude_step(const est_params_t *p, est_state_t *s, float att[3], c
     for (int i = 0; i < 3; i++) s->attitude[i] = att[i];
 }
 
+#ifdef FW_UNIT_TESTS
+static int no_unpacked;     /* make unit: the float path alone, to compare with */
+static float last_quality; /* and the quality either path formed */
+#define TEST_QUALITY(q) (last_quality = (q))
+#else
+#define no_unpacked 0
+#define TEST_QUALITY(q) ((void)0)
+#endif
+
+/* The triangle of triangulate below on unpacked floats, for beams mounted at x = 0 (its shortcut): the
+ * same operations on the same operands in the same order, each rounded as IEEE does (fw_mul_u,
+ * fw_add_u; a - b is a + (-b), exact negation), the two divisions in floats.  -1 sends the caller to
+ * the float operations: some operand or result is not a normal float (a zero, a subnormal, an
+ * overflow), which that path handles; 0 and 1 are triangulate's answer. */
+typedef fw_unpacked_t u_t;
+FW_INLINE u_t u_neg(u_t a) { a.sign ^= 1u; return a; }
+#define U_LOAD(dst, x) do { if (!fw_unpack((x), &(dst))) return -1; } while (0)
+#define U_MUL(o, a, b) do { if (!fw_mul_u(&(a), &(b), &(o))) return -1; } while (0)
+#define U_ADD(o, a, b) do { if (!fw_add_u(&(a), &(b), &(o))) return -1; } while (0)
+#define U_SUB(o, a, b) do { u_t nb_ = u_neg(b); U_ADD(o, a, nb_); } while (0)
+FW_RAMFUNC static int triangle_u(const est_params_t *p, const est_state_t *s, const float ranges[FW_SONARS],
+                                 const trig_t *c, float offset[2])
+{
+    u_t y1, y2, z1, z2, py[FW_SONARS], pz[FW_SONARS];
+    U_LOAD(y1, c->y1); U_LOAD(y2, c->y2); U_LOAD(z1, c->z1); U_LOAD(z2, c->z2);
+    for (int j = 0; j < FW_SONARS; j++) {
+        u_t r, bc, bs, my, mz, t, by, bz, vy, vz;
+        U_LOAD(r, ranges[j]); U_LOAD(bc, s->beam_cos[j]); U_LOAD(bs, s->beam_sin[j]);
+        U_LOAD(my, p->mounts[3 * j + 1]); U_LOAD(mz, p->mounts[3 * j + 2]);
+        U_MUL(t, r, bc); U_ADD(by, my, t);          /* by = my + r cos */
+        bs = u_neg(bs);
+        U_MUL(t, r, bs); U_ADD(bz, mz, t);          /* bz = mz + r (-sin) */
+        U_MUL(vy, y1, by); U_MUL(vz, z1, by);       /* normal, so not zeros: +-0 (0 mx) + v = v */
+        U_MUL(t, y2, bz); U_ADD(py[j], vy, t);
+        U_MUL(t, z2, bz); U_ADD(pz[j], vz, t);
+    }
+    u_t b0, b1, c0, c1, d0, d1, t0, t1, t2, t3, sides2, cross;
+    U_SUB(b0, py[1], py[0]); U_SUB(b1, pz[1], pz[0]);
+    U_SUB(c0, py[2], py[0]); U_SUB(c1, pz[2], pz[0]);
+    U_SUB(d0, c0, b0); U_SUB(d1, c1, b1);
+    U_MUL(t0, b0, b0); U_MUL(t1, b1, b1); U_ADD(t2, t0, t1);
+    U_MUL(t0, c0, c0); U_MUL(t1, c1, c1); U_ADD(t3, t0, t1);
+    U_ADD(sides2, t2, t3);
+    U_MUL(t0, d0, d0); U_MUL(t1, d1, d1); U_ADD(t2, t0, t1);
+    U_ADD(sides2, sides2, t2);                      /* > 0: a normal square sum */
+    U_MUL(t0, b0, c1); U_MUL(t1, b1, c0); U_SUB(cross, t0, t1);
+    u_t k, two, num, den;
+    U_LOAD(k, TWO_SQRT3);
+    u_t across = cross;
+    across.sign = 0u;
+    U_MUL(t0, k, across);
+    float quality = fw_pack(&t0) / fw_pack(&sides2);
+    TEST_QUALITY(quality);
+    if (!fw_ge(quality, p->min_quality)) return 0;
+    U_MUL(t0, c0, d0); U_MUL(t1, c1, d1); U_ADD(num, t0, t1);   /* c0 (c0 - b0) + c1 (c1 - b1) */
+    U_LOAD(two, 2.0f);
+    U_MUL(den, two, cross);
+    float l1f = fw_pack(&num) / fw_pack(&den);
+    /* the fix's last four operations: unpacked when l1 is normal, else in floats on the same values */
+    u_t l1, half, hb0, hb1, ey, ez, cy, cz;
+    if (fw_unpack(l1f, &l1)) {
+        U_LOAD(half, 0.5f);
+        U_MUL(hb0, half, b0); U_ADD(ey, py[0], hb0);
+        U_MUL(hb1, half, b1); U_ADD(ez, pz[0], hb1);
+        u_t nb1 = u_neg(b1);
+        U_MUL(t0, l1, nb1); U_ADD(cy, ey, t0);
+        U_MUL(t1, l1, b0); U_ADD(cz, ez, t1);
+        offset[0] = -fw_pack(&cy);
+        offset[1] = -fw_pack(&cz);
+    } else {
+        float fb0 = fw_pack(&b0), fb1 = fw_pack(&b1);
+        offset[0] = -((fw_pack(&py[0]) + 0.5f * fb0) + l1f * (-fb1));
+        offset[1] = -((fw_pack(&pz[0]) + 0.5f * fb1) + l1f * fb0);
+    }
+    return 1;
+}
+#undef U_LOAD
+#undef U_MUL
+#undef U_ADD
+#undef U_SUB
+
 /* triangulate, three beams: circumcentre of the wall points rotated into earth axes */
-static int triangulate(const est_params_t *p, const est_state_t *s, const float ranges[FW_SONARS],
+FW_RAMFUNC static int triangulate(const est_params_t *p, const est_state_t *s, const float ranges[FW_SONARS],
                        const uint8_t ok[FW_SONARS], const trig_t *c, float offset[2])
 {
     /* a fix needs all three beams: without one the caller keeps the previous fix, and nothing else
@@ -118,6 +199,11 @@ static int triangulate(const est_params_t *p, const est_state_t *s, const float 
     for (int j = 0; j < FW_SONARS; j++) {
         float x = ranges[j];
         if (!(fw_isfinite(x) && fw_ge(x, p->min_range) && fw_le(x, p->max_range) && ok[j])) return 0;
+    }
+    if (!no_unpacked && fw_isfinite(c->y0) && fw_isfinite(c->z0) && ((fw_bits(p->mounts[0]) | fw_bits(p->mounts[3])
+                                                      | fw_bits(p->mounts[6])) << 1) == 0) {
+        int k = triangle_u(p, s, ranges, c, offset);
+        if (k >= 0) return k;
     }
     float py[FW_SONARS], pz[FW_SONARS];
     for (int j = 0; j < FW_SONARS; j++) {
@@ -140,6 +226,7 @@ static int triangulate(const est_params_t *p, const est_state_t *s, const float 
     float sides2 = ((b0 * b0 + b1 * b1) + (c0 * c0 + c1 * c1)) + (d0 * d0 + d1 * d1);
     float cross = b0 * c1 - b1 * c0;
     float quality = TWO_SQRT3 * fw_absf(cross) / (fw_gt(sides2, 0.0f) ? sides2 : 1.0f);
+    TEST_QUALITY(quality);
     if (!fw_ge(quality, p->min_quality)) return 0;
     float l1 = (c0 * (c0 - b0) + c1 * (c1 - b1)) / (2.0f * cross);
     float cy = (py[0] + 0.5f * b0) + l1 * (-b1);
@@ -149,20 +236,37 @@ static int triangulate(const est_params_t *p, const est_state_t *s, const float 
     return 1;
 }
 
+#ifdef FW_UNIT_TESTS
+int est_test_triangulate(const est_params_t *p, const est_state_t *s, const float ranges[FW_SONARS],
+                         const float att[3], int unpacked, float offset[2], int *unpacked_answered,
+                         float *quality)
+{
+    static const uint8_t ok[FW_SONARS] = {1, 1, 1};
+    trig_t c = trig(att);
+    float scratch[2];
+    *unpacked_answered = triangle_u(p, s, ranges, &c, scratch) >= 0;
+    no_unpacked = !unpacked;
+    int k = triangulate(p, s, ranges, ok, &c, offset);
+    no_unpacked = 0;
+    *quality = last_quality;
+    return k;
+}
+#endif
+
 /* |x| < 2^127: x + x is exact and finite, and 0.5 (x + x) is x (zeros and subnormals too) */
-static inline int fw_doubles_exactly(float x) { return (fw_bits(x) & 0x7f800000u) < 0x7f000000u; }
+FW_RAMFUNC static inline int fw_doubles_exactly(float x) { return (fw_bits(x) & 0x7f800000u) < 0x7f000000u; }
 
 /* Without a fix JAX still computes x + 0 (z - x0) and P - 0 P, and v - (+-0) = v for a finite v that
  * is not a zero (for v = -0 it could be +0): the hold is exact for such entries.  |z|, |x0| < 2^126
  * keeps z - x0 finite, so the +0 gain times it is a zero. */
-static inline int fw_nonzero_finite(float v) { return (fw_bits(v) << 1) != 0 && fw_isfinite(v); }
-static inline int fw_below_2_126(float v) { return (fw_bits(v) & 0x7f800000u) < 0x7e800000u; }
+FW_RAMFUNC static inline int fw_nonzero_finite(float v) { return (fw_bits(v) << 1) != 0 && fw_isfinite(v); }
+FW_RAMFUNC static inline int fw_below_2_126(float v) { return (fw_bits(v) & 0x7f800000u) < 0x7e800000u; }
 
 /* one axis's gain and next prior covariance: a function of its covariance, the fix's validity and the
  * parameters only, so an axis with the same bits as the other takes the other's result */
 typedef struct { float g0, g1, P[2][2]; } kalman_cov_t;
 
-static void kalman_cov(const est_params_t *p, const est_state_t *s, int i, int ok, kalman_cov_t *o)
+FW_RAMFUNC static void kalman_cov(const est_params_t *p, const est_state_t *s, int i, int ok, kalman_cov_t *o)
 {
     const float (*P)[2] = s->kalman_cov[i];
     float n00, n01, n10, n11;
@@ -191,7 +295,7 @@ static void kalman_cov(const est_params_t *p, const est_state_t *s, int i, int o
     o->P[1][1] = p11 + s->k_qt[i];
 }
 
-static void kalman_step(const est_params_t *p, est_state_t *s, const float z[2], const float a[2], int ok,
+FW_RAMFUNC static void kalman_step(const est_params_t *p, est_state_t *s, const float z[2], const float a[2], int ok,
                         float position[2])
 {
     kalman_cov_t cov[2];
@@ -222,7 +326,7 @@ static void kalman_step(const est_params_t *p, est_state_t *s, const float z[2],
     }
 }
 
-void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out_t *out)
+FW_RAMFUNC void est_step(const est_params_t *p, est_state_t *s, const est_in_t *in, est_out_t *out)
 {
     /* the IMU reads relative to its reset: add the declared start back */
     float att[3] = {in->attitude[0] + s->attitude0[0], in->attitude[1] + s->attitude0[1],
