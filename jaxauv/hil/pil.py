@@ -144,6 +144,14 @@ class Link:
             self.pending.append(m)
             self.log.append((now, m))
 
+    def drain(self, settle=0.05):
+        """Drop every message received so far and whatever arrives within ``settle`` seconds: what is
+        waited for next answers what is sent next, not a frame queued while the host was busy."""
+        end = time.monotonic() + settle
+        while (left := end - time.monotonic()) > 0:
+            self._read(left)
+        self.pending.clear()
+
     def wait(self, pred, timeout=5.0):
         """The first pending message for which ``pred`` holds (the ones before it are dropped; ``log`` keeps all)."""
         deadline = time.monotonic() + timeout
@@ -303,22 +311,35 @@ def _failsafe_check(link, sens, plant, noise, sense, setpoints, ctrl, range_lsb,
         time.sleep(0.02)
     if trip is None:
         return {"tripped": False}
-    off_after = act  # ACTUATORS after the trip
-    # the stream comes back: still off (latched)
+    # each check below first drops what was queued (a loaded host reads replies late: a reply to an
+    # earlier frame must not stand for the answer to the next one)
+    link.drain()
+    seq += 1
+    link.send(_sensors_frame(seq & 0xFFFF, raw, range_lsb))
+    off_after = link.wait(lambda m: isinstance(m, P.Actuators), timeout=5.0)  # ACTUATORS after the trip
+    # the stream comes back: still off (latched), so no armed ACTUATORS may follow
+    link.drain()
     seq += 1
     link.send(P.Setpoint(seq=seq & 0xFFFF, setpoint=tuple(float(v) for v in setpoints[-1])))
     link.send(_sensors_frame(seq & 0xFFFF, raw, range_lsb))
     latched = link.wait(lambda m: isinstance(m, P.Actuators), timeout=5.0)
+    link.send(_sensors_frame((seq + 1) & 0xFFFF, raw, range_lsb))  # a second period of the stream back
+    latched_again = link.wait(lambda m: isinstance(m, P.Actuators), timeout=5.0)
     # ARM, then a fresh stream: on again
-    link.send(P.Arm(seq=(seq + 1) & 0xFFFF, mode=MODE["onboard"]))
+    link.drain()
     seq += 2
+    link.send(P.Arm(seq=seq & 0xFFFF, mode=MODE["onboard"]))
+    seq += 1
     link.send(P.Setpoint(seq=seq & 0xFFFF, setpoint=tuple(float(v) for v in setpoints[-1])))
     link.send(_sensors_frame(seq & 0xFFFF, raw, range_lsb))
-    rearmed = link.wait(lambda m: isinstance(m, P.Actuators), timeout=5.0)
+    try:
+        rearmed = link.wait(lambda m: isinstance(m, P.Actuators) and m.armed, timeout=5.0)
+    except TimeoutError:
+        rearmed = None
     return {"tripped": True, "latency_ms": int(trip - last_armed),
             "pumps_off_after_trip": (not off_after.armed) and max(off_after.duty) == 0.0,
-            "latched_with_stream_back": (not latched.armed) and max(latched.duty) == 0.0,
-            "rearmed_by_arm": bool(rearmed.armed)}
+            "latched_with_stream_back": all((not m.armed) and max(m.duty) == 0.0 for m in (latched, latched_again)),
+            "rearmed_by_arm": rearmed is not None}
 
 
 def cmd_pil(args):
