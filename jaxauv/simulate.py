@@ -19,7 +19,7 @@ from ._util import as_float, check_field, concrete_or_none
 from .controller import Controller, controller_init, controller_step, make_controller
 from .dynamics import PlantInput, plant_constants
 from .pid import Gains, check_filter
-from .plant import pipe_substeps, plant_init
+from .plant import near_wall, pipe_substeps, plant_init
 from .sensors import Sensors, draw_noise, perfect_measurement, sensors_init, sensors_step
 from .sonar import Pipe, make_pipe, wall_clearance
 from .vehicle import Vehicle
@@ -206,7 +206,8 @@ def trace_count() -> int:
 
 
 def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
-            vectorised: bool = False, gradient_window: int | None = None, skip_far: bool = False) -> Trajectory:
+            vectorised: bool = False, gradient_window: int | None = None, skip_far: bool = False,
+            batch_axis: str | None = None, flat_carry: bool = False) -> Trajectory:
     """Un-jitted closed loop (compose it inside your own jit / vmap / grad).
 
     ``vectorised=True`` selects the plant layout made for ``jax.vmap`` over many
@@ -224,7 +225,21 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
 
     ``skip_far`` skips the wall contact's arithmetic in control periods when
     the hull is far from the wall (:func:`jaxauv.plant.pipe_substeps`): worth it
-    for one vehicle (what :func:`simulate` sets), not under ``vmap``.
+    for one vehicle (what :func:`simulate` sets).  Under a ``vmap`` whose
+    ``axis_name`` is ``batch_axis`` it pays too: the whole batch skips the
+    contact in a period when no member is near the wall (one ``psum`` per
+    tick), where a per-member cond would become a select that computes both.
+    With the hard contact the values are the same as without skipping; with
+    the smooth one the skipped force is below 1e-15 N (a 0.5 mm sigmoid times
+    a softplus, both at least 20 widths off with the hull >= 1 cm from the wall).
+
+    ``flat_carry`` carries the loop state as one flat float array and stacks
+    the per-tick outputs as one (ticks, 40) array (:class:`_FlatLayout`):
+    cheaper to differentiate on XLA:CPU, what the tuner's loss uses.  One
+    vehicle gives the same values to the bit as the default tree of small
+    leaves (tested); under ``vmap`` with sensors XLA fuses the chain
+    differently and the last bit can move, so the forward entry points
+    (:func:`simulate`, :func:`simulate_batch`, the verification) keep the tree.
     """
     _TRACES["rollout"] += 1
     sensors = scenario.sensors
@@ -242,12 +257,13 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
     hull_radius = vehicle.radius
     length = vehicle.length
 
-    def tick(carry, xs):
+    def tick(flat, xs):
+        floats, others = flat
         if gradient_window:
             cut = xs[2] % gradient_window == 0
-            carry = jax.tree.map(lambda x: jnp.where(cut, jax.lax.stop_gradient(x), x)
-                                 if jnp.issubdtype(x.dtype, jnp.inexact) else x, carry)
-        plant, ctrl, sens = carry
+            floats = jax.tree.map(lambda x: jnp.where(cut, jax.lax.stop_gradient(x), x)
+                                  if jnp.issubdtype(x.dtype, jnp.inexact) else x, floats)
+        plant, ctrl, sens = carry_layout.unpack(floats, others)
         sp, noise, _, current = xs
         if sensors is None:
             meas, fix_valid = perfect_measurement(plant), jnp.ones((), bool)
@@ -256,14 +272,21 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
             fix_valid = info.fix_valid
         ctrl, flows = controller_step(params, ctrl, sp, meas)
         delivered = flows if scenario.pump_gain is None else flows * scenario.pump_gain.astype(dtype)
-        nxt, touch = pipe_substeps(consts, plant, PlantInput(flow_command=delivered, current=current), dt,
-                                   scenario.substeps, wall, vectorised=vectorised, skip_far=skip_far)
+        inputs = PlantInput(flow_command=delivered, current=current)
+        if skip_far and wall is not None and batch_axis is not None:
+            near = jax.lax.psum(near_wall(wall, plant, scenario.substeps * dt).astype(jnp.int32), batch_axis) > 0
+            nxt, touch = jax.lax.cond(
+                near, lambda: pipe_substeps(consts, plant, inputs, dt, scenario.substeps, wall, vectorised=vectorised),
+                lambda: pipe_substeps(consts, plant, inputs, dt, scenario.substeps, None, vectorised=vectorised))
+        else:
+            nxt, touch = pipe_substeps(consts, plant, inputs, dt, scenario.substeps, wall, vectorised=vectorised,
+                                       skip_far=skip_far)
         clearance = wall_clearance(pipe, hull_radius, plant.eta, length)
         hit = touch.force > 0  # (the angle's inputs are guarded too: atan2(0, 0) has a NaN gradient)
         angle = jnp.where(hit, contact_angle(touch.ny, jnp.where(hit, touch.nz, -1.0)), 0.0)
-        out = (plant.eta, plant.nu, meas, ctrl.command, flows, plant.flows, clearance, fix_valid,
-               (touch.force, touch.station, angle))
-        return (nxt, ctrl, sens), out
+        out = (plant.eta, plant.nu, meas, ctrl.command, flows, plant.flows, clearance, touch.force, touch.station,
+               angle)
+        return carry_layout.pack((nxt, ctrl, sens)), (out_layout.pack(out), fix_valid)
 
     plant0 = plant_init(vehicle, scenario.eta0, scenario.nu0)
     if sensors is None:
@@ -275,12 +298,99 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
         keys = draw_noise(sensors, k_run, (scenario.ticks,), dtype)  # one draw for the whole run
         meas0 = perfect_measurement(plant0)  # the first estimate is the declared start
     ctrl0 = controller_init(params, meas0)
-    (_, ctrl, _), (eta, nu, meas, cmd, flows, pump, clearance, fix_valid, touch) = jax.lax.scan(
-        tick, (plant0, ctrl0, sens0), (setpoints, keys, jnp.arange(scenario.ticks), currents))
+    carry0 = (plant0, ctrl0, sens0)
+    carry_layout = _FlatLayout(carry0) if flat_carry else _TreeLayout()
+    out_layout = _OUT if flat_carry else _TreeOutputs()
+    (floats, others), (outs, fix_valid) = jax.lax.scan(
+        tick, carry_layout.pack(carry0), (setpoints, keys, jnp.arange(scenario.ticks), currents))
+    _, ctrl, _ = carry_layout.unpack(floats, others)
+    eta, nu, meas, cmd, flows, pump, clearance, force, station, angle = out_layout.unpack_stacked(outs)
     t = jnp.arange(scenario.ticks, dtype=dtype) * scenario.control_period.astype(dtype)
     return Trajectory(t=t, eta=eta, nu=nu, setpoint=setpoints, measurement=meas, command=cmd,
-                      flows=flows, pump_flows=pump, wall_clearance=clearance, contact_force=touch[0],
-                      contact_station=touch[1], contact_angle=touch[2], fix_valid=fix_valid, faults=ctrl.faults)
+                      flows=flows, pump_flows=pump, wall_clearance=clearance, contact_force=force,
+                      contact_station=station, contact_angle=angle, fix_valid=fix_valid, faults=ctrl.faults)
+
+
+class _FlatLayout:
+    """The scan carry as one flat float array plus its other leaves (ints, bools, keys).
+
+    XLA:CPU handles a scan (and its derivatives) over a few large arrays much
+    better than over dozens of small leaves; packing and unpacking is exact
+    (concatenate and slice), so the values are those of the tree carry.
+    The float leaves must share one dtype (the vehicle's).
+    """
+
+    def __init__(self, tree):
+        leaves, self.treedef = jax.tree.flatten(tree)
+        self.is_float = [jnp.issubdtype(x.dtype, jnp.inexact) for x in leaves]
+        self.shapes = [x.shape for x, f in zip(leaves, self.is_float) if f]
+        dtypes = {x.dtype for x, f in zip(leaves, self.is_float) if f}
+        if len(dtypes) > 1:
+            raise ValueError(f"rollout: the loop state mixes float dtypes {sorted(map(str, dtypes))}")
+        self.sizes = [int(np.prod(sh)) for sh in self.shapes]
+        self.offsets = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
+
+    def pack(self, tree):
+        leaves = self.treedef.flatten_up_to(tree)
+        floats = [jnp.ravel(x) for x, f in zip(leaves, self.is_float) if f]
+        return jnp.concatenate(floats), tuple(x for x, f in zip(leaves, self.is_float) if not f)
+
+    def unpack(self, floats, others):
+        it_o = iter(others)
+        out, k = [], 0
+        for f in self.is_float:
+            if f:
+                a, b = self.offsets[k], self.offsets[k + 1]
+                out.append(floats[a:b].reshape(self.shapes[k]))
+                k += 1
+            else:
+                out.append(next(it_o))
+        return jax.tree.unflatten(self.treedef, out)
+
+
+class _TreeLayout:
+    """The loop state and outputs as they are (the reference layout of :class:`_FlatLayout`)."""
+
+    @staticmethod
+    def pack(tree):
+        return tree, ()
+
+    @staticmethod
+    def unpack(tree, others):
+        return tree
+
+
+
+class _TreeOutputs:
+    """The per-tick outputs as they are (the reference layout of :class:`_OutLayout`)."""
+
+    @staticmethod
+    def pack(outs):
+        return outs
+
+    @staticmethod
+    def unpack_stacked(outs):
+        return outs
+
+
+class _OutLayout:
+    """The per-tick float outputs packed into one row, unpacked from the stacked (ticks, width) array."""
+
+    def __init__(self, sizes):
+        self.sizes = sizes
+        self.offsets = np.concatenate([[0], np.cumsum([max(n, 1) for n in sizes])]).astype(int)
+
+    def pack(self, outs):
+        return jnp.concatenate([jnp.reshape(x, (-1,)) for x in outs])
+
+    def unpack_stacked(self, rows):
+        return tuple(rows[:, a] if n == 0 else rows[:, a:a + n]
+                     for a, n in zip(self.offsets[:-1], self.sizes))
+
+
+# eta, nu, measurement, command, flows, delivered flows (vectors); clearance, contact force, station, angle
+# (scalars, size 0 here meaning "one column, squeezed")
+_OUT = _OutLayout([6, 6, 5, 5, 7, 7, 0, 0, 0, 0])
 
 
 _rollout_jit = eqx.filter_jit(rollout)

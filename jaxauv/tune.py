@@ -140,6 +140,14 @@ class LossConfig:
     of 30 members 0.40 s against 0.77 s, a forward population of 60 0.14 s against 0.33 s."""
     cvar_alpha: float = 0.2
     """Fraction of worst members CVaR averages [-]."""
+    skip_far: bool = True
+    """Skip the wall contact in control periods where no member can reach the wall
+    (:func:`jaxauv.simulate.rollout`'s ``skip_far`` over the batch): the smooth contact is below
+    1e-15 N there (the hull >= 1 cm off the wall, 20 widths of its 0.5 mm sigmoid), and computing it cost most of a forward pass and of its
+    derivatives."""
+    flat_carry: bool = True
+    """The rollout's loop state as one flat array (:func:`jaxauv.simulate.rollout`; same values):
+    False is the tree of small leaves, kept to measure against."""
 
     def __post_init__(self):
         if self.aggregate not in ("mean", "cvar", "max"):
@@ -372,13 +380,17 @@ def for_gradients(scenario: Scenario, *, horizon_ticks: int | None = None) -> Sc
                                ticks=scenario.ticks if horizon_ticks is None else horizon_ticks)
 
 
+_MEMBERS = "members"  # the vmap axis of a batch's members (the rollout's wall skip reduces over it)
+
+
 def batch_member_residuals(gains: Gains, batch: Batch, cfg: LossConfig, gradient_window=None):
     """(B, R) residual vectors of the members and their soft metrics for one gain set (un-jitted)."""
     def one(v, s, k, t):
-        traj = rollout(v, gains, s, key=k, vectorised=cfg.vectorised, gradient_window=gradient_window)
+        traj = rollout(v, gains, s, key=k, vectorised=cfg.vectorised, gradient_window=gradient_window,
+                       skip_far=cfg.skip_far, batch_axis=_MEMBERS, flat_carry=cfg.flat_carry)
         return case_residuals(traj, t, cfg, v.pumps.max_flow)
     key_axis = None if batch.keys is None else 0
-    return jax.vmap(one, in_axes=(0, 0, key_axis, 0))(batch.vehicles, batch.scenarios, batch.keys,
+    return jax.vmap(one, in_axes=(0, 0, key_axis, 0), axis_name=_MEMBERS)(batch.vehicles, batch.scenarios, batch.keys,
                                                       batch.targets)
 
 

@@ -1,5 +1,6 @@
 """simulate(): jit, vmap over parameter leaves, grad, trace counts."""
 
+import dataclasses
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -136,3 +137,29 @@ def test_batched_layout_equals_single_runs(x64):
         for name in ("contact_force", "contact_station", "contact_angle"):
             np.testing.assert_allclose(np.asarray(getattr(batch, name)[i]), np.asarray(getattr(one, name)),
                                        rtol=0, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def flat_vs_tree(short):
+    """Short rollouts (3 s) with the flat and the tree loop state, sensors off and on, hard logic."""
+    sc = dataclasses.replace(short, ticks=30)
+    run = eqx.filter_jit(lambda v, g, s, flat: jaxauv.rollout(v, g, s, flat_carry=flat))
+    v, g = jaxauv.paper_vehicle(), recommended_gains()
+    out = {}
+    for name, s in (("perfect", sc), ("sensors", dataclasses.replace(sc, sensors=jaxauv.make_sensors()))):
+        out[name] = [run(v, g, s, flat) for flat in (True, False)]
+    return out
+
+
+@pytest.mark.parametrize("case", ["perfect", "sensors"])
+def test_flat_carry_is_bit_identical_to_the_tree(flat_vs_tree, case):
+    flat, tree = flat_vs_tree[case]
+    for f in ("t", "eta", "nu", "setpoint", "measurement", "command", "flows", "pump_flows", "wall_clearance",
+              "contact_force", "contact_station", "contact_angle", "fix_valid", "faults"):
+        a, b = np.asarray(getattr(flat, f)), np.asarray(getattr(tree, f))
+        assert a.dtype == b.dtype and a.shape == b.shape, f
+        assert a.tobytes() == b.tobytes(), f"{case}: {f} differs"
+    # the run is not trivial: the vehicle moved and the sensors saw something other than the truth
+    assert float(np.max(np.abs(np.asarray(flat.eta[-1, 1:3])))) > 0.003
+    if case == "sensors":
+        assert not np.array_equal(np.asarray(flat.measurement[:, 1]), np.asarray(flat.eta[:, 1]))
