@@ -207,7 +207,7 @@ def trace_count() -> int:
 
 def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
             vectorised: bool = False, gradient_window: int | None = None, skip_far: bool = False,
-            batch_axis: str | None = None, flat_carry: bool = False) -> Trajectory:
+            batch_axis: str | tuple | None = None, flat_carry: bool = False) -> Trajectory:
     """Un-jitted closed loop (compose it inside your own jit / vmap / grad).
 
     ``vectorised=True`` selects the plant layout made for ``jax.vmap`` over many
@@ -226,7 +226,7 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
     ``skip_far`` skips the wall contact's arithmetic in control periods when
     the hull is far from the wall (:func:`jaxauv.plant.pipe_substeps`): worth it
     for one vehicle (what :func:`simulate` sets).  Under a ``vmap`` whose
-    ``axis_name`` is ``batch_axis`` it pays too: the whole batch skips the
+    ``axis_name`` is ``batch_axis`` (or several nested ones, a tuple) it pays too: the whole batch skips the
     contact in a period when no member is near the wall (one ``psum`` per
     tick), where a per-member cond would become a select that computes both.
     With the hard contact the values are the same as without skipping; with

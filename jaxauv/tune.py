@@ -383,20 +383,24 @@ def for_gradients(scenario: Scenario, *, horizon_ticks: int | None = None) -> Sc
 _MEMBERS = "members"  # the vmap axis of a batch's members (the rollout's wall skip reduces over it)
 
 
-def batch_member_residuals(gains: Gains, batch: Batch, cfg: LossConfig, gradient_window=None):
-    """(B, R) residual vectors of the members and their soft metrics for one gain set (un-jitted)."""
+def batch_member_residuals(gains: Gains, batch: Batch, cfg: LossConfig, gradient_window=None, outer_axes=()):
+    """(B, R) residual vectors of the members and their soft metrics for one gain set (un-jitted).
+
+    ``outer_axes``: names of enclosing ``vmap`` axes (e.g. a population of gain sets) that the
+    wall skip reduces over as well, so that it stays one cond for the whole call.
+    """
     def one(v, s, k, t):
         traj = rollout(v, gains, s, key=k, vectorised=cfg.vectorised, gradient_window=gradient_window,
-                       skip_far=cfg.skip_far, batch_axis=_MEMBERS, flat_carry=cfg.flat_carry)
+                       skip_far=cfg.skip_far, batch_axis=(_MEMBERS, *outer_axes), flat_carry=cfg.flat_carry)
         return case_residuals(traj, t, cfg, v.pumps.max_flow)
     key_axis = None if batch.keys is None else 0
     return jax.vmap(one, in_axes=(0, 0, key_axis, 0), axis_name=_MEMBERS)(batch.vehicles, batch.scenarios, batch.keys,
                                                       batch.targets)
 
 
-def batch_losses(gains: Gains, batch: Batch, cfg: LossConfig, gradient_window=None):
+def batch_losses(gains: Gains, batch: Batch, cfg: LossConfig, gradient_window=None, outer_axes=()):
     """(B,) member losses (sums of squares of their residuals) and their soft metrics (un-jitted)."""
-    r, metrics = batch_member_residuals(gains, batch, cfg, gradient_window)
+    r, metrics = batch_member_residuals(gains, batch, cfg, gradient_window, outer_axes)
     return jnp.sum(jnp.square(r), axis=1), metrics
 
 
@@ -412,10 +416,10 @@ def batch_residuals(theta, gmap: "GainMap", batch: Batch, cfg: LossConfig):
 _TRACES = {"loss": 0}
 
 
-def batch_loss(theta, gmap: GainMap, batch: Batch, cfg: LossConfig, gradient_window=None):
+def batch_loss(theta, gmap: GainMap, batch: Batch, cfg: LossConfig, gradient_window=None, outer_axes=()):
     """The aggregated loss of ``theta`` over ``batch``, and ``(member losses, SoftMetrics)``."""
     _TRACES["loss"] += 1
-    losses, metrics = batch_losses(gmap.gains(theta), batch, cfg, gradient_window)
+    losses, metrics = batch_losses(gmap.gains(theta), batch, cfg, gradient_window, outer_axes)
     return aggregate(losses, cfg), (losses, metrics)
 
 
@@ -438,8 +442,11 @@ def _residuals_and_jacobian(theta, gmap, batch, cfg):
 _lm_jacobian = eqx.filter_jit(_residuals_and_jacobian)
 _lm_residuals = eqx.filter_jit(batch_residuals)
 _loss_and_grad = eqx.filter_jit(jax.value_and_grad(batch_loss, has_aux=True))
+_POPULATION = "population"
+# the wall skip reduces over the population too: reduced over the members only, it would be a select
 _population_loss = eqx.filter_jit(
-    lambda thetas, gmap, batch, cfg: jax.vmap(lambda th: batch_loss(th, gmap, batch, cfg)[0])(thetas))
+    lambda thetas, gmap, batch, cfg: jax.vmap(lambda th: batch_loss(th, gmap, batch, cfg, outer_axes=(_POPULATION,))[0],
+                                              axis_name=_POPULATION)(thetas))
 
 
 # ---------------------------------------------------------------- verification (hard logic)
