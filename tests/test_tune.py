@@ -389,3 +389,23 @@ def test_cli_evaluate_bad_band_exits_2(band, capsys):
     assert main(["evaluate", "--band-pct", band]) == 2
     err = capsys.readouterr().err
     assert err.startswith("jaxauv: error: --band-pct") and err.count("\n") == 1
+
+
+def test_wall_skip_over_members_and_population_keeps_the_loss():
+    """The loss's rollouts skip the wall contact where no member (and no population member) is near it:
+    the CMA-ES population loss, reduced over both vmap axes, equals the loss of each gain set computed
+    with the contact in every period (the skipped smooth force is < 1e-15 N)."""
+    import dataclasses
+
+    from jaxauv.tune import _population_loss, batch_loss, problem_from_spec
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    full = io.load_tuning(str(root / "experiments" / "scenarios" / "table10.toml"))
+    spec = full._replace(plants=full.plants[:1], seeds=(0,), horizon_ticks=20)
+    gmap, train, _ = problem_from_spec(spec._replace(axes=("pitch", "yaw")), io.load_gains(HAND))
+    th = gmap.theta0()
+    thetas = jnp.stack([th, th + 0.3, th - 0.3])
+    skipped = np.asarray(_population_loss(thetas, gmap, train, spec.loss))
+    every = dataclasses.replace(spec.loss, skip_far=False)
+    full_contact = np.asarray(jax.jit(jax.vmap(lambda t: batch_loss(t, gmap, train, every)[0]))(thetas))
+    np.testing.assert_allclose(skipped, full_contact, rtol=1e-6)
+    assert np.ptp(full_contact) > 1e-3 * np.max(full_contact)  # the three gain sets really differ
