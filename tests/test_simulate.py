@@ -141,14 +141,12 @@ def test_batched_layout_equals_single_runs(x64):
 
 @pytest.fixture(scope="module")
 def flat_vs_tree(short):
-    """Short rollouts (3 s) with the flat and the tree loop state, sensors off and on, hard logic."""
-    sc = dataclasses.replace(short, ticks=30)
-    run = eqx.filter_jit(lambda v, g, s, flat: jaxauv.rollout(v, g, s, flat_carry=flat))
+    """The flat loop state against simulate's tree one (the perfect run's compile is shared with the tests
+    above), sensors off and on, hard logic, 8 s."""
+    flat_run = eqx.filter_jit(lambda v, g, s: jaxauv.rollout(v, g, s, flat_carry=True, skip_far=True))
     v, g = jaxauv.paper_vehicle(), recommended_gains()
-    out = {}
-    for name, s in (("perfect", sc), ("sensors", dataclasses.replace(sc, sensors=jaxauv.make_sensors()))):
-        out[name] = [run(v, g, s, flat) for flat in (True, False)]
-    return out
+    return {name: (flat_run(v, g, s), jaxauv.simulate(v, g, s))
+            for name, s in (("perfect", short), ("sensors", dataclasses.replace(short, sensors=jaxauv.make_sensors())))}
 
 
 @pytest.mark.parametrize("case", ["perfect", "sensors"])
