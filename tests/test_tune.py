@@ -13,7 +13,7 @@ import jaxauv
 from jaxauv import io
 from jaxauv.metrics import step_info
 from jaxauv.simulate import make_scenario, simulate
-from jaxauv.tune import (NTS_MAX, GainMap, LossConfig, Targets, _lm_jacobian, _lm_residuals, aggregate,
+from jaxauv.tune import (NTS_MAX, GainMap, LossConfig, Targets, _lm_jacobian, aggregate,
                          batch_loss, case_loss, case_residuals, for_gradients, load_checkpoint, make_batch,
                          optimise, reference_response, verify)
 
@@ -46,8 +46,10 @@ def test_loss_gradient_matches_central_differences_for_gains_and_coefficients(x6
 
     theta = gmap.theta0()
     c0 = jnp.log(jnp.abs(jnp.stack([vehicle.hydro.M_qq, vehicle.hydro.M_qdot]).astype(jnp.float64)))
-    g_theta, g_c = jax.jit(jax.grad(loss, argnums=(0, 1)))(theta, c0)
-    f = jax.jit(loss)
+    # one compile serves the gradient and every finite-difference evaluation (its value)
+    value_and_grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    f = lambda th, c: value_and_grad(th, c)[0]  # noqa: E731
+    g_theta, g_c = value_and_grad(theta, c0)[1]
     assert float(f(theta, c0)) > 0.1  # the hinges are active
 
     def central(x, i, fn, h=1e-5):
@@ -71,8 +73,9 @@ def test_loss_gradient_matches_central_differences_for_gains_and_coefficients(x6
     np.testing.assert_allclose(2 * J.T @ r, np.asarray(g_theta), rtol=1e-8, atol=1e-12)
     v = jnp.asarray(np.random.default_rng(0).normal(size=theta.size))
     h = 1e-5
-    fd_r = (np.asarray(_lm_residuals(theta + h * v, gmap, batch, cfg))
-            - np.asarray(_lm_residuals(theta - h * v, gmap, batch, cfg))) / (2 * h)
+    # (the residuals at the shifted points from the same compiled call as J: one compile fewer)
+    fd_r = (np.asarray(_lm_jacobian(theta + h * v, gmap, batch, cfg)[0])
+            - np.asarray(_lm_jacobian(theta - h * v, gmap, batch, cfg)[0])) / (2 * h)
     assert np.linalg.norm(J @ np.asarray(v) - fd_r) / np.linalg.norm(fd_r) < 1e-4
 
 
