@@ -49,17 +49,8 @@ float fw_sqrtf_libm(float x) { return sqrtf(x); }
  * magnitude: k is then the larger addend (no swap) and the sum cannot be a zero.  0 otherwise. */
 FW_INLINE int horner_stage(uint32_t *ss, int32_t *es, uint32_t *ms, int32_t er, uint32_t mr, uint32_t k)
 {
-    uint64_t p = (uint64_t)*ms * mr;
-    uint32_t hi = (uint32_t)(p >> 32), lo = (uint32_t)p, m;
     int32_t e = *es + er - 127;
-    if (hi & 0x8000u) {
-        m = (hi << 8) | (lo >> 24);
-        e++;
-        fw_round_even(&m, &e, lo & 0xffffffu, 0x800000u);
-    } else {
-        m = (hi << 9) | (lo >> 23);
-        fw_round_even(&m, &e, lo & 0x7fffffu, 0x400000u);
-    }
+    uint32_t m = fw_mant_product(*ms, mr, &e);
     uint32_t sk = k >> 31, mk = (k & 0x7fffffu) | 0x800000u;
     int32_t ek = (int32_t)((k >> 23) & 0xffu);
     if (e < 1 || e > ek || (e == ek && m >= mk)) return 0;

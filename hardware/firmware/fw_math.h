@@ -139,20 +139,28 @@ FW_INLINE void fw_round_even(uint32_t *m, int32_t *e, uint32_t rest, uint32_t ha
     }
 }
 
+/* The product of two 24-bit mantissas rounded to 24 bits (to nearest, ties to even); *e holds the
+ * sum of the biased exponents less the bias and is advanced when the product carries. */
+FW_INLINE uint32_t fw_mant_product(uint32_t ma, uint32_t mb, int32_t *e)
+{
+    uint64_t p = (uint64_t)ma * mb; /* [2^46, 2^48) */
+    uint32_t hi = (uint32_t)(p >> 32), lo = (uint32_t)p, m;
+    if (hi & 0x8000u) {
+        m = (hi << 8) | (lo >> 24);
+        ++*e;
+        fw_round_even(&m, e, lo & 0xffffffu, 0x800000u);
+    } else {
+        m = (hi << 9) | (lo >> 23);
+        fw_round_even(&m, e, lo & 0x7fffffu, 0x400000u);
+    }
+    return m;
+}
+
 /* o = a b; 0 when the result is not a normal float */
 FW_INLINE int fw_mul_u(const fw_unpacked_t *a, const fw_unpacked_t *b, fw_unpacked_t *o)
 {
-    uint64_t p = (uint64_t)a->mant * b->mant; /* [2^46, 2^48) */
-    uint32_t hi = (uint32_t)(p >> 32), lo = (uint32_t)p, m;
     int32_t e = a->exp + b->exp - 127;
-    if (hi & 0x8000u) {
-        m = (hi << 8) | (lo >> 24);
-        e++;
-        fw_round_even(&m, &e, lo & 0xffffffu, 0x800000u);
-    } else {
-        m = (hi << 9) | (lo >> 23);
-        fw_round_even(&m, &e, lo & 0x7fffffu, 0x400000u);
-    }
+    uint32_t m = fw_mant_product(a->mant, b->mant, &e);
     o->sign = a->sign ^ b->sign;
     o->exp = e;
     o->mant = m;
