@@ -1,6 +1,6 @@
 """Benchmark: robustness-study throughput in-process and on a 2-worker local Dask cluster, and peak memory.
 
-    python experiments/bench_robustness.py [--samples 2048] [--chunk 256] [--workers 2] [--duration 60] [--json]
+    python experiments/bench_robustness.py [--samples 4096] [--chunk 1024] [--workers 2] [--duration 60] [--json]
 
 The study is the Table IV set-1 closed loop (60 s, sensors on, -0.05 m/s
 current) over ``experiments/spreads/table2.toml``.  Each engine first runs a
@@ -39,8 +39,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 def _args(argv):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--samples", type=int, default=2048)
-    p.add_argument("--chunk", type=int, default=256)
+    p.add_argument("--samples", type=int, default=4096)
+    p.add_argument("--chunk", type=int, default=1024)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--host-devices", type=int, default=os.cpu_count() or 1)
     p.add_argument("--duration", type=float, default=60.0)

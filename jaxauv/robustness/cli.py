@@ -15,7 +15,8 @@ def register(sub) -> None:
     s.add_argument("--samples", required=True, type=int, help="samples (base points of a Saltelli design)")
     s.add_argument("--out", required=True, help="output directory (manifest, chunks, summary, figures)")
     s.add_argument("--gains", help="gains JSON, 'paper' (Table VI) or 'recommended' (default)")
-    s.add_argument("--chunk", type=int, default=256, help="runs per chunk (default 256)")
+    s.add_argument("--chunk", type=int, default=1024,
+                   help="runs per chunk (default 1024: a larger batch spreads the scan's per-step overhead)")
     s.add_argument("--resume", action="store_true", help="continue the study in --out, computing missing chunks")
     s.add_argument("--scheduler", help="local, local:W (a Dask LocalCluster of W workers) or tcp://HOST:PORT")
     s.add_argument("--worst-case", action="store_true", help="also search the worst case by gradients")
