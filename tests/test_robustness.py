@@ -279,21 +279,8 @@ def test_ou_current_statistics():
 # ---------------------------------------------------------------- compiled study
 
 @pytest.fixture(scope="module")
-def compile_cache(tmp_path_factory):
-    """A persistent compilation cache for this module: the Dask workers load the study's executable from it."""
-    keys = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-            "jax_persistent_cache_min_entry_size_bytes")
-    old = {k: getattr(jax.config, k) for k in keys}
-    jax.config.update(keys[0], str(tmp_path_factory.mktemp("xla_cache")))
-    jax.config.update(keys[1], 0.0)
-    jax.config.update(keys[2], 0)
-    yield
-    for k, v in old.items():
-        jax.config.update(k, v)
-
-
-@pytest.fixture(scope="module")
-def study_files(tmp_path_factory, compile_cache):
+def study_files(tmp_path_factory):
+    # the Dask workers load the study's executable from the run's compilation cache (tests/conftest.py)
     d = tmp_path_factory.mktemp("robust")
     (d / "s.toml").write_text(SCENARIO)
     (d / "u.toml").write_text(SPREAD)
