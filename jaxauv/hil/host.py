@@ -41,6 +41,7 @@ import math
 import os
 import signal
 import sys
+import threading
 import time
 
 import numpy as np
@@ -94,8 +95,6 @@ class CsvLog:
     """
 
     def __init__(self, path):
-        import threading
-
         self.fh = open(path, "w")
         self.fh.write(",".join(HIL_COLUMNS + RAW_COLUMNS) + "\n")
         self.fh.flush()
@@ -497,6 +496,4 @@ class HostLoop:
 
 
 def _main_thread():
-    import threading
-
     return threading.current_thread() is threading.main_thread()
