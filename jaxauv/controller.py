@@ -35,6 +35,9 @@ class Controller(eqx.Module):
     """(5,) PID output saturation, fraction of full flow [-]."""
     smoothing: jax.Array
     """epsilon of the smooth logic [-] (fraction of full command)."""
+    command_tau: jax.Array | None = None
+    """(5,) time constant of a first-order low-pass on each axis's PID output, before the
+    switching logic [s]; 0 passes the output through, None has no filter (the paper's controller)."""
     logic: str = eqx.field(static=True, default="hard")
     mixer: str = eqx.field(static=True, default="desaturate")
     actuation: str = eqx.field(static=True, default="thrust")
@@ -55,20 +58,27 @@ class Controller(eqx.Module):
         check_field("controller.smoothing", self.smoothing, unit="-", positive=True)
         check_field("controller.output_limit", self.output_limit, unit="-", positive=True)
         check_field("controller.max_flow", self.max_flow, unit="m^3/s", positive=True)
+        if self.command_tau is not None:
+            check_field("controller.command_filter_s", self.command_tau, unit="s", nonnegative=True)
 
 
 class ControllerState(eqx.Module):
     pid: PIDState
     command: jax.Array
-    """(5,) last per-axis command, signed fraction of full flow (for logging)."""
+    """(5,) last per-axis command, signed fraction of full flow: logged, held on a bad sample, and the
+    state of the command low-pass."""
     faults: jax.Array
     """Count of samples whose error or output was non-finite and was replaced."""
 
 
 def make_controller(vehicle: Vehicle, gains: Gains, *, period=0.1, logic="hard", mixer="desaturate", actuation="thrust",
                     smoothing=0.05, output_limit=1.0, form="parallel", anti_windup=True,
-                    derivative_on_measurement=True) -> Controller:
-    """Assemble a :class:`Controller` for a vehicle (checks N Ts when values are concrete)."""
+                    derivative_on_measurement=True, command_filter=None) -> Controller:
+    """Assemble a :class:`Controller` for a vehicle (checks N Ts when values are concrete).
+
+    ``command_filter`` is the low-pass time constant [s], one for all axes or
+    five in AXES order, or None for no filter.
+    """
     p = concrete_or_none(period)
     if p is not None:
         check_filter(gains, float(p))
@@ -76,7 +86,9 @@ def make_controller(vehicle: Vehicle, gains: Gains, *, period=0.1, logic="hard",
     return Controller(
         gains=gains, switching_table=vehicle.switching_table, max_flow=vehicle.pumps.max_flow,
         period=as_float(period, dtype), output_limit=jnp.broadcast_to(as_float(output_limit, dtype), (5,)),
-        smoothing=as_float(smoothing, dtype), logic=logic, mixer=mixer, actuation=actuation, form=form,
+        smoothing=as_float(smoothing, dtype),
+        command_tau=None if command_filter is None else jnp.broadcast_to(as_float(command_filter, dtype), (5,)),
+        logic=logic, mixer=mixer, actuation=actuation, form=form,
         anti_windup=anti_windup, derivative_on_measurement=derivative_on_measurement,
     )
 
@@ -114,6 +126,10 @@ def controller_step(params: Controller, state: ControllerState, setpoint, measur
     pid, command = pid_step(params.gains, state.pid, safe_error, d_in, params.period, params.output_limit,
                             form=params.form, anti_windup=params.anti_windup, smooth_eps=eps,
                             angular=_ANGULAR)
+    if params.command_tau is not None:
+        # the low-pass's state is the last command; a = 1 at tau = 0 gives 1 * u + 0 * c = u exactly
+        a = params.period / (params.command_tau + params.period)
+        command = a * command + (1 - a) * state.command
     # hold the axes that saw a bad sample
     pid = jax.tree.map(lambda new, old: jnp.where(finite, new, old), pid, state.pid)
     command = jnp.where(finite, command, state.command)

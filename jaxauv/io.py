@@ -47,7 +47,8 @@ _SECTIONS: dict[str, dict[str, object]] = {
                 "imu_quantise": True, "imu_reset_samples": 1, "imu_drift_deg_per_sqrt_s": None, "attitude_filter": True, "surge_noise_mps": 0.002, "sliding_window_s": 15.0,
                 "kalman_accel_noise_mps2": 0.02},
     "controller": {"logic": "hard", "smoothing": 0.05, "mixer": "desaturate", "actuation": "thrust", "form": "parallel",
-                   "anti_windup": True, "derivative_on_measurement": True, "output_limit": 1.0},
+                   "anti_windup": True, "derivative_on_measurement": True, "output_limit": 1.0,
+                   "command_filter_s": None},
 }
 #: Plausibility bounds [file units], inclusive: a value outside is a typo or a unit slip, refused naming its key.
 #: A small in-pipe AUV: 0.1-1000 kg, 0.1-20 m long, in water (900-1100 kg/m^3), a pipe at most
@@ -332,8 +333,22 @@ def _scenario_and_seed(path, doc: dict):
         output_limit=_number(path, "[controller] output_limit", c["output_limit"], positive=True),
         form=c["form"], anti_windup=c["anti_windup"],
         derivative_on_measurement=c["derivative_on_measurement"],
+        command_filter=_command_filter(path, c["command_filter_s"]),
     )
     return vehicle, scenario, seed
+
+
+def _command_filter(path, value):
+    """``[controller] command_filter_s``: absent (no filter), one time constant, or five in AXES order."""
+    if value is None:
+        return None
+    where = "[controller] command_filter_s"
+    taus = _vector(path, where, value, 5) if isinstance(value, list) else [_number(path, where, value)]
+    for tau in taus:
+        # beyond a minute the axis would hardly respond in any run this tool makes: a unit slip (ms?)
+        if not 0.0 <= tau <= 60.0:
+            raise ConfigError(f"{path}: {where}: {tau:g} s is outside 0 to 60 s")
+    return taus if len(taus) == 5 else taus[0]
 
 
 def _check_poses(path, setpoint, eta0, diameter, vehicle, where=None):

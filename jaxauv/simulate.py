@@ -49,6 +49,8 @@ class Scenario(eqx.Module):
     """The sensor chain, or None for perfect sensing."""
     pump_gain: jax.Array | None = None
     """(7,) delivered / commanded flow of each pump [-] (1 healthy, 0 stuck off); None is all healthy."""
+    command_filter: jax.Array | None = None
+    """(5,) time constant of the controller's low-pass on each axis's PID output [s]; None: no filter."""
     ticks: int = eqx.field(static=True, default=600)
     """Number of control periods."""
     substeps: int = eqx.field(static=True, default=10)
@@ -67,6 +69,8 @@ class Scenario(eqx.Module):
         check_field("initial", self.eta0, unit="SI")
         if self.pump_gain is not None:
             check_field("pump_gain", self.pump_gain, unit="-", nonnegative=True)
+        if self.command_filter is not None:
+            check_field("controller.command_filter_s", self.command_filter, unit="s", nonnegative=True)
         if self.ticks < 1 or self.substeps < 1:
             raise ValueError(f"simulation needs ticks >= 1 and substeps >= 1, got {self.ticks}, {self.substeps}")
 
@@ -83,7 +87,7 @@ def make_scenario(setpoint=(0.0, 0.0, 0.0, 0.0, 0.0), *, current=(0.0, 0.0, 0.0)
                   duration=60.0, dt=0.01, control_period=0.1, logic="hard", mixer="desaturate", actuation="thrust",
                   smoothing=0.05, output_limit=1.0, form="parallel", anti_windup=True,
                   derivative_on_measurement=True, pipe_diameter=0.8, sensors: Sensors | None = None,
-                  dtype=None, vehicle: Vehicle | None = None) -> Scenario:
+                  command_filter=None, dtype=None, vehicle: Vehicle | None = None) -> Scenario:
     """Build a :class:`Scenario` from SI values; the control period must be a multiple of dt.
 
     The default 0.8 m pipe is the built-in Table IV scenarios': the Table IV
@@ -93,7 +97,8 @@ def make_scenario(setpoint=(0.0, 0.0, 0.0, 0.0, 0.0), *, current=(0.0, 0.0, 0.0)
     contact").  Setpoints (every row of a schedule) and the initial pose are
     refused with ``ValueError`` naming the keys if the hull of ``vehicle``
     (default: the paper's, 1.15 m long, 0.05 m radius) would reach beyond the
-    wall there.
+    wall there.  ``command_filter`` is the controller's low-pass time
+    constant [s] (one, or five in AXES order; None: no filter).
     """
     if not (np.isfinite(duration) and duration > 0):
         raise ValueError(f"simulation.duration_s must be finite and > 0, got {duration}")
@@ -113,6 +118,7 @@ def make_scenario(setpoint=(0.0, 0.0, 0.0, 0.0, 0.0), *, current=(0.0, 0.0, 0.0)
         nu0=f(np.zeros(6) if nu0 is None else nu0), dt=f(dt), smoothing=f(smoothing),
         output_limit=f(output_limit), pipe=make_pipe(pipe_diameter), sensors=sensors, ticks=ticks, substeps=substeps, logic=logic, mixer=mixer, actuation=actuation,
         form=form, anti_windup=anti_windup, derivative_on_measurement=derivative_on_measurement,
+        command_filter=None if command_filter is None else jnp.broadcast_to(f(command_filter), (5,)),
     )
 
 
@@ -185,7 +191,7 @@ def controller_for(vehicle: Vehicle, gains: Gains, scenario: Scenario) -> Contro
         vehicle, gains, period=scenario.control_period if period is None else period,
         logic=scenario.logic, mixer=scenario.mixer, actuation=scenario.actuation, smoothing=scenario.smoothing,
         output_limit=scenario.output_limit, form=scenario.form, anti_windup=scenario.anti_windup,
-        derivative_on_measurement=scenario.derivative_on_measurement,
+        derivative_on_measurement=scenario.derivative_on_measurement, command_filter=scenario.command_filter,
     )
 
 

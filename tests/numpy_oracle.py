@@ -96,6 +96,9 @@ class OracleParams:
         self.form = scenario.form
         self.anti_windup = bool(scenario.anti_windup)
         self.dom = bool(scenario.derivative_on_measurement)
+        # the command low-pass: None is no filter, tau = 0 passes the PID output through
+        tau = scenario.command_filter
+        self.tau = None if tau is None else np.broadcast_to(_f64(tau), (5,)).copy()
         if self.logic != "hard":
             raise NotImplementedError("the oracle implements the hard switching logic only")
         if self.mixer not in ("clip", "desaturate") or self.actuation not in ("flow", "thrust"):
@@ -189,8 +192,12 @@ def _rk4(p: OracleParams, s, q_cmd):
 
 # ----------------------------------------------------------------------------- controller
 
-def _controller(p: OracleParams, xi, xf, setpoint, meas):
-    """One sample; returns (xi, xf, command u, pump flows, desaturation peak, fault)."""
+def _controller(p: OracleParams, xi, xf, c_prev, setpoint, meas):
+    """One sample; returns (xi, xf, command u, pump flows, desaturation peak, fault).
+
+    ``c_prev`` is the last command, the state of the optional first-order
+    low-pass c = a u + (1 - a) c_prev, a = Ts / (tau + Ts), on each PID output.
+    """
     e = setpoint - meas
     e[4] = math.atan2(math.sin(e[4]), math.cos(e[4]))
     finite = np.isfinite(e)
@@ -219,6 +226,9 @@ def _controller(p: OracleParams, xi, xf, setpoint, meas):
         xf_new[a] = xf[a] + p.N[a] * p.Ts * diff
         if a == 4:
             xf_new[a] = math.atan2(math.sin(xf_new[a]), math.cos(xf_new[a]))
+        if p.tau is not None:
+            alpha = p.Ts / (p.tau[a] + p.Ts)
+            u[a] = alpha * u[a] + (1.0 - alpha) * c_prev[a]
     # switching logic, summed in thrust (Q^2) space
     q2 = np.zeros(7)
     for a in range(5):
@@ -257,9 +267,10 @@ def oracle_rollout(vehicle, gains, scenario) -> dict:
     meas0 = np.array([s[6], s[1], s[2], s[4], s[5]])
     xf = -meas0 if p.dom else np.zeros(5)  # bumpless start of the derivative on measurement
     faults = 0
+    u = np.zeros(5)
     for k in range(n):
         meas = np.array([s[6], s[1], s[2], s[4], s[5]])
-        xi, xf, u, flows, peak, fault = _controller(p, xi, xf, p.setpoints[k], meas)
+        xi, xf, u, flows, peak, fault = _controller(p, xi, xf, u, p.setpoints[k], meas)
         faults += fault
         out["eta"][k] = s[0:6]
         out["nu"][k] = s[6:12]

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxauv
 from jaxauv.controller import controller_init, controller_step, make_controller
@@ -27,6 +28,38 @@ def test_float32_and_float64_agree():
             assert q.dtype == (jnp.float64 if x64 else jnp.float32)
             out[x64] = np.asarray(q, np.float64)
     np.testing.assert_allclose(out[False], out[True], rtol=1e-5, atol=1e-11)
+
+
+def test_command_filter_is_a_first_order_lag_and_tau_zero_is_no_filter(vehicle32):
+    """P-only axes on a constant error: the command follows u (1 - (1 - a)^(k+1)), a = Ts / (tau + Ts),
+    the flows come from the filtered command, and tau = 0 gives the unfiltered controller to the bit."""
+    z = jnp.zeros(5)
+    gains = jaxauv.Gains(P=jnp.array([0.5, 2.0, -1.0, 4.0, 3.0]), I=z, D=z, N=jnp.full(5, 5.0))
+    taus = jnp.array([0.0, 0.1, 0.3, 1.0, 2.5])
+    sp = jnp.array([0.1, 0.05, 0.2, 0.1, -0.1])
+    meas = jnp.zeros(5)
+    filt = make_controller(vehicle32, gains, command_filter=taus)
+    zero = make_controller(vehicle32, gains, command_filter=0.0)
+    none = make_controller(vehicle32, gains)
+    u = np.clip(np.asarray(gains.P) * np.asarray(sp), -1, 1)
+    a = 0.1 / (np.asarray(taus, np.float64) + 0.1)
+    # a P = 1 controller fed the filtered command as its error: the flows the mixer makes of that command
+    probe = make_controller(vehicle32, jaxauv.Gains(P=jnp.ones(5), I=z, D=z, N=jnp.full(5, 5.0)))
+    sf, s0, sn = controller_init(filt), controller_init(zero), controller_init(none)
+    for k in range(30):
+        sf, qf = controller_step(filt, sf, sp, meas)
+        s0, q0 = controller_step(zero, s0, sp, meas)
+        sn, qn = controller_step(none, sn, sp, meas)
+        np.testing.assert_allclose(np.asarray(sf.command), u * (1 - (1 - a) ** (k + 1)), rtol=2e-5, atol=1e-7)
+        assert np.array_equal(np.asarray(q0), np.asarray(qn))
+        assert np.array_equal(np.asarray(s0.command), np.asarray(sn.command))
+        _, q_probe = controller_step(probe, controller_init(probe), sf.command, meas)
+        assert np.array_equal(np.asarray(qf), np.asarray(q_probe))
+    # a bad sample on one axis holds that axis's filter state (its last command)
+    held, _ = controller_step(filt, sf, sp, meas.at[1].set(jnp.nan))
+    assert float(held.command[1]) == float(sf.command[1]) and float(held.command[2]) != float(sf.command[2])
+    with pytest.raises(ValueError, match="command_filter_s"):
+        make_controller(vehicle32, gains, command_filter=-0.1)
 
 
 def test_nonfinite_measurement_never_reaches_the_pumps(vehicle32):

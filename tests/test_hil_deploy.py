@@ -74,6 +74,11 @@ def test_unsupported_controller_options(tmp_path, capsys):
     path = _gains_file(tmp_path, lambda d: None)
     assert main(["deploy", path, "--scenario", str(s), "--port", str(tmp_path / "nope")]) == 2
     assert f"{s}: [controller] logic" in capsys.readouterr().err
+    f = tmp_path / "filtered.toml"
+    f.write_text(text.replace('logic = "hard"', 'logic = "hard"\ncommand_filter_s = 0.3'))
+    _, scen = io.load_scenario(f)
+    with pytest.raises(io.ConfigError, match=r"filtered.toml: \[controller\] command_filter_s"):
+        validate(io.recommended_gains(), scen, "g.json", str(f))
 
 
 def test_good_gains_pass_validation_and_the_port_is_next(tmp_path, capsys):

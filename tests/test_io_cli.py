@@ -47,6 +47,15 @@ def test_scenario_loads_in_si(tmp_path):
     assert float(vehicle.hydro.Y_vv) == pytest.approx(-47.4)
 
 
+def test_command_filter_key_is_one_or_five_time_constants(tmp_path):
+    _, plain = load_scenario(write(tmp_path, "a.toml", GOOD))
+    _, one = load_scenario(write(tmp_path, "b.toml", GOOD + "command_filter_s = 0.3\n"))
+    _, five = load_scenario(write(tmp_path, "c.toml", GOOD + "command_filter_s = [0, 0.1, 0.2, 0.3, 0.4]\n"))
+    assert plain.command_filter is None
+    np.testing.assert_allclose(np.asarray(one.command_filter), [0.3] * 5, rtol=1e-7)
+    np.testing.assert_allclose(np.asarray(five.command_filter), [0, 0.1, 0.2, 0.3, 0.4], rtol=1e-7)
+
+
 def test_vehicle_overrides_take_either_sign(tmp_path):
     v1, _ = load_scenario(write(tmp_path, "a.toml", GOOD.replace('coefficients = "paper"',
                                 'coefficients = "ref18"\nX_uu = 2.0\nZ_ww = -30.0\nmass_kg = 2.6\nL_J_m = 0.25')))
@@ -67,6 +76,10 @@ BAD_SCENARIOS = [
     (GOOD.replace('coefficients = "paper"', 'coefficients = "paper"\nY_vv = nan'), "[vehicle] Y_vv: must be finite"),
     (GOOD.replace('mixer = "clip"', 'mixer = "blend"'), "[controller] mixer"),
     (GOOD.replace("current_mps = [-0.05, 0.0, 0.0]", "current_mps = [-0.05, 0.0]"), "[environment] current_mps"),
+    (GOOD + "command_filter_s = -0.1\n", "[controller] command_filter_s: -0.1 s is outside 0 to 60 s"),
+    (GOOD + "command_filter_s = [0.1, 0.2]\n", "[controller] command_filter_s: expected a list of 5 numbers"),
+    (GOOD + 'command_filter_s = "0.3"\n', "[controller] command_filter_s: expected a number"),
+    (GOOD + "command_filter_s = 300\n", "[controller] command_filter_s: 300 s is outside 0 to 60 s"),
 ]
 
 

@@ -86,12 +86,17 @@ def test_rollout_matches_numpy_oracle(vehicle, mixer, actuation):
 
 
 def test_rollout_matches_oracle_options(vehicle):
-    """Derivative on measurement, a lower output limit, a wrapped yaw error, a moving start."""
+    """Derivative on measurement, a lower output limit, a wrapped yaw error, a moving start, the
+    command low-pass (tau 0 on surge: passed through)."""
     psi0 = math.radians(-178.0)  # setpoint - psi0 = 183 deg: the yaw error must wrap to -177 deg
     scenario = jaxauv.make_scenario(
         SETPOINT, current=[-0.05, 0.02, 0.01], duration=3.0, mixer="desaturate", actuation="thrust",
-        derivative_on_measurement=True, output_limit=0.8,
+        derivative_on_measurement=True, output_limit=0.8, command_filter=[0.0, 0.2, 0.5, 0.1, 0.3],
         eta0=[0.0, 0.0, 0.0, math.radians(5.0), math.radians(-3.0), psi0],
         nu0=[0.05, -0.02, 0.01, 0.05, -0.02, 0.03])
     assert SETPOINT[4] - psi0 > math.pi
-    _compare(vehicle, _gains(), scenario)
+    traj, _ = _compare(vehicle, _gains(), scenario)
+    # the filter acts: the commands differ from an unfiltered run's by far more than the tolerance
+    plain = _rollout(vehicle, _gains(), eqx.tree_at(lambda s: s.command_filter, scenario, None,
+                                                      is_leaf=lambda x: x is None))
+    assert np.max(np.abs(np.asarray(plain.command) - np.asarray(traj.command))) > 0.05

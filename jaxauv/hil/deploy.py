@@ -51,6 +51,8 @@ def validate(gains, scenario, path: str, scenario_path: str = "scenario") -> Non
     if scenario.logic != "hard":
         raise ConfigError(f"{scenario_path}: [controller] logic: the firmware runs the hard switching logic only, "
                           f"got {scenario.logic!r}")
+    if scenario.command_filter is not None:
+        raise ConfigError(f"{scenario_path}: [controller] command_filter_s: the firmware has no command low-pass yet")
     limit = np.asarray(scenario.output_limit, np.float64).ravel()
     if not (np.all(limit == limit[0]) and 0 < limit[0] <= 1):
         raise ConfigError(f"{scenario_path}: [controller] output_limit: the firmware takes one limit in (0, 1], got {limit}")

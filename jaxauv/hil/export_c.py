@@ -78,6 +78,8 @@ def check_supported(scenario):
     if scenario.logic != "hard":
         raise ValueError("[controller] logic: the firmware runs the hard switching logic only, got "
                          f"{scenario.logic!r}")
+    if scenario.command_filter is not None:
+        raise ValueError("[controller] command_filter_s: the firmware has no command low-pass yet")
     s = scenario.sensors
     if s is None:
         raise ValueError("[sensors] enabled: the firmware estimates from raw readings; a scenario with perfect "
