@@ -51,10 +51,22 @@ ALT_OPTIONS = {  # every option the default scenario does not use
 }
 
 
+#: the alt scenario's command low-pass when the default has none: nonzero, a different tau per axis [s]
+ALT_COMMAND_TAU = (0.1, 0.25, 0.4, 0.15, 0.3)
+
+
+def _toggle_command_filter(src: str) -> str:
+    """The scenario text with the command low-pass switched: added when absent, removed when present."""
+    if re.search(r"^command_filter_s\s*=", src, re.M):
+        return re.sub(r"^command_filter_s\s*=.*$", "", src, flags=re.M)
+    return src.replace('logic = "hard"', f'logic = "hard"\ncommand_filter_s = {list(ALT_COMMAND_TAU)}')
+
+
 @pytest.fixture(scope="session")
 def goldens(tmp_path_factory):
     """Two export-c runs side by side (the two cores): the default scenario and gains, and the same
-    scenario with every other controller and estimator option; 2000 ticks each.  The recommended
+    scenario with every other controller and estimator option (the command low-pass switched too:
+    on where the default has none, off where it has one); 2000 ticks each.  The recommended
     gains are tuned for the default options: with the others the vehicle drifts to the wall after
     about 45 s, which leaves the rest of that run to the lost-fix paths."""
     out = tmp_path_factory.mktemp("golden")
@@ -62,6 +74,7 @@ def goldens(tmp_path_factory):
     for a, b in ALT_OPTIONS.items():
         assert a in src
         src = src.replace(a, b)
+    src = _toggle_command_filter(src)
     (out / "alt.toml").write_text(src)
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["PYTHONPATH"] = str(ROOT)
@@ -166,6 +179,30 @@ def test_c_units(build_dir):
     assert msg.duty == (0.0, 0.25, 0.5, 1.0, 0.0, 0.125, 0.75) and msg.measurement[4] == -3.0
 
 
+def test_goldens_cover_the_command_filter_both_ways(goldens):
+    """One golden run has the command low-pass (nonzero, a different tau per axis) and one has none, and
+    the filter changed the recorded commands: the replays below prove it bit for bit both ways."""
+    from jaxauv.hil.export_c import HEADER, RECORD, _dtype
+
+    hd = _dtype(HEADER)
+    runs = {}
+    for k, d in goldens.items():
+        blob = (d / "golden.bin").read_bytes()
+        h = np.frombuffer(blob[:hd.itemsize], hd)[0]
+        tau = json.loads((d / "golden.json").read_text())["command_tau_s"]
+        assert h["command_filter"][0] == (tau is not None)
+        assert np.array_equal(h["command_tau"], np.zeros(5, np.float32) if tau is None else np.float32(tau))
+        runs[k] = tau, np.frombuffer(blob[hd.itemsize:], _dtype(RECORD))["ctl_command"], h
+    (tau, cmd, h), = [v for v in runs.values() if v[0] is not None]
+    (_, raw, _), = [v for v in runs.values() if v[0] is None]
+    assert min(tau) > 0 and len(set(tau)) == 5
+    # c[k] - c[k-1] = a (u[k] - c[k-1]) with |u|, |c| <= limit: no step beyond 2 a limit, a = Ts / (tau + Ts);
+    # the saturated PID outputs of the unfiltered run swing further on every axis
+    bound = 2 * h["output_limit"] * h["period"][0] / (np.float64(tau) + h["period"][0])
+    steps = lambda c: np.max(np.abs(np.diff(c.astype(np.float64), axis=0)), axis=0)  # noqa: E731
+    assert np.all(steps(cmd) <= bound * (1 + 1e-6)) and np.all(steps(raw) > 1.1 * bound), (steps(cmd), steps(raw))
+
+
 @pytest.mark.parametrize("which", ["default", "alt"])
 def test_host_golden_bit_exact(goldens, build_dir, which):
     need("make", "cc")
@@ -257,8 +294,10 @@ def test_m3_link_and_gains_under_qemu(tmp_path, build_dir):
     """The board image over its UART: boot state, gains read back and set (CRC as the Python codec
     computes it), refused while armed or unstable, saved only with the right CRC; bad frames counted."""
     need("make", "arm-none-eabi-gcc", "qemu-system-arm")
-    from jaxauv.hil import protocol as P
+    from jaxauv import io
+    from jaxauv.hil import messages as M, protocol as P
     from jaxauv.hil.messages import CAUSE, GAIN_OPTIONS, MODE, NAK_REASON, STATE, PROTOCOL_VERSION
+    from jaxauv.hil.models import gains_message, options_bits
     from jaxauv.hil.pil import Link, Qemu
 
     # the committed gains header's image, shared with the size and deploy tests (jaxauv pil builds its own)
@@ -273,8 +312,10 @@ def test_m3_link_and_gains_under_qemu(tmp_path, build_dir):
         ack = link.wait(lambda m: isinstance(m, P.GainsAck))
         rec = json.loads((resources.files("jaxauv") / "data" / "recommended_gains.json").read_text())
         assert ack.P == tuple(float(np.float32(rec[a]["P"])) for a in ("surge", "sway", "heave", "pitch", "yaw"))
-        fields = {k: getattr(ack, k) for k in ("P", "I", "D", "N", "period_s", "output_limit", "options")}
+        fields = {f.name: getattr(ack, f.name) for f in M.BY_NAME["GAINS_SET"].fields}
         assert ack.crc == P.gains_crc(P.GainsSet(seq=0, **fields)) == boot.gains_crc and not ack.saved
+        _, scenario = io.load_scenario(resources.files("jaxauv") / "data" / "table4_set1.toml")
+        assert ack.command_tau_s == gains_message(io.recommended_gains(), scenario).command_tau_s
         new = P.GainsSet(seq=2, **dict(fields, P=(1.0, 2.0, 3.0, 4.0, 5.0)))
         link.send(new)
         ack = link.wait(lambda m: isinstance(m, P.GainsAck))
@@ -282,6 +323,17 @@ def test_m3_link_and_gains_under_qemu(tmp_path, build_dir):
         link.send(P.GainsSet(seq=3, **dict(fields, N=(30.0,) * 5)))  # N Ts = 3: unstable filter
         nak = link.wait(lambda m: isinstance(m, P.Nak))
         assert (nak.refused_seq, nak.reason) == (3, NAK_REASON["invalid_value"])
+        # the command low-pass: time constants without its option bit are refused (one "no filter" encoding)
+        bit = GAIN_OPTIONS["command_filter"]
+        link.send(P.GainsSet(seq=10, **dict(fields, options=fields["options"] & ~bit, command_tau_s=(0.2,) * 5)))
+        assert link.wait(lambda m: isinstance(m, P.Nak)).refused_seq == 10
+        filt = P.GainsSet(seq=11, **dict(fields, options=fields["options"] | bit, command_tau_s=(0.1, 0.2, 0.0, 0.4, 60.0)))
+        link.send(filt)
+        back = link.wait(lambda m: isinstance(m, P.GainsAck))
+        assert back.command_tau_s == filt.command_tau_s and back.options & bit and back.crc == P.gains_crc(filt)
+        link.send(new)
+        ack = link.wait(lambda m: isinstance(m, P.GainsAck))
+        assert ack.crc == P.gains_crc(new)
         link.send(P.GainsSave(seq=4, crc=(ack.crc + 1) & 0xFFFF))
         assert link.wait(lambda m: isinstance(m, P.Nak)).reason == NAK_REASON["crc_mismatch"]
         link.send(P.GainsSave(seq=5, crc=ack.crc))
@@ -297,8 +349,10 @@ def test_m3_link_and_gains_under_qemu(tmp_path, build_dir):
         link.send(P.GainsGet(seq=9))
         status = link.wait(lambda m: isinstance(m, P.Status) and m.accepted >= 8)
         assert status.rejected == 2 and status.state == STATE["armed"]
-        # the default scenario's options: anti-windup, derivative on measurement, desaturate, thrust, parallel
-        assert fields["options"] == sum(GAIN_OPTIONS.values())
+        # the default scenario's options: anti-windup, derivative on measurement, desaturate, thrust, parallel,
+        # and the command low-pass when the built-in scenario sets one
+        assert fields["options"] == sum(GAIN_OPTIONS.values()) - (0 if scenario.command_filter is not None else bit)
+        assert fields["options"] == options_bits(scenario)
 
 
 def test_deploy_to_the_m3_firmware(tmp_path, build_dir):

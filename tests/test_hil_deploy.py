@@ -74,11 +74,34 @@ def test_unsupported_controller_options(tmp_path, capsys):
     path = _gains_file(tmp_path, lambda d: None)
     assert main(["deploy", path, "--scenario", str(s), "--port", str(tmp_path / "nope")]) == 2
     assert f"{s}: [controller] logic" in capsys.readouterr().err
+
+
+def test_command_filter_goes_with_the_gains(tmp_path):
+    """The firmware has the command low-pass: a scenario's time constants pass validation and travel in
+    GAINS_SET with the option bit; one that the link cannot carry is refused naming the file and key."""
+    import equinox as eqx
+    import numpy as np
+
+    with open(os.path.join(os.path.dirname(io.__file__), "data", "table4_set1.toml")) as fh:
+        text = fh.read().replace("command_filter_s", "# command_filter_s")  # whatever the built-in sets
     f = tmp_path / "filtered.toml"
-    f.write_text(text.replace('logic = "hard"', 'logic = "hard"\ncommand_filter_s = 0.3'))
+    f.write_text(text.replace('logic = "hard"', 'logic = "hard"\ncommand_filter_s = [0.1, 0.25, 0.0, 0.15, 60.0]'))
     _, scen = io.load_scenario(f)
-    with pytest.raises(io.ConfigError, match=r"filtered.toml: \[controller\] command_filter_s"):
-        validate(io.recommended_gains(), scen, "g.json", str(f))
+    validate(io.recommended_gains(), scen, "g.json", str(f))
+    msg = gains_message(io.recommended_gains(), scen)
+    bit = M.GAIN_OPTIONS["command_filter"]
+    assert msg.options & bit and msg.command_tau_s == tuple(float(np.float32(x)) for x in (0.1, 0.25, 0.0, 0.15, 60.0))
+    f0 = tmp_path / "plain.toml"
+    f0.write_text(text)
+    _, plain = io.load_scenario(f0)
+    msg0 = gains_message(io.recommended_gains(), plain)
+    assert not msg0.options & bit and msg0.command_tau_s == (0.0,) * 5
+    assert P.gains_crc(msg) != P.gains_crc(msg0)
+    # the loader and Scenario's own check refuse these already; a scenario edited in place reaches validate
+    for bad in (np.nan, -0.1, 61.0, np.inf):
+        tau = np.array([0.1, 0.2, 0.3, bad, 0.5], np.float32)
+        with pytest.raises(io.ConfigError, match=r"filtered.toml: \[controller\] command_filter_s: pitch"):
+            validate(io.recommended_gains(), eqx.tree_at(lambda x: x.command_filter, scen, tau), "g.json", str(f))
 
 
 def test_good_gains_pass_validation_and_the_port_is_next(tmp_path, capsys):
@@ -95,7 +118,7 @@ def test_refuses_1200_baud(tmp_path, capsys):
 
 
 class _ForeignDue:
-    """A peer on a pty that speaks protocol version 2: it sends STATUS frames nobody here can accept."""
+    """A peer on a pty that speaks another protocol version: it sends STATUS frames nobody here can accept."""
 
     def __init__(self, version=M.PROTOCOL_VERSION + 1):
         self.master, slave = os.openpty()
@@ -122,12 +145,14 @@ class _ForeignDue:
         os.close(self.master)
 
 
-def test_refuses_a_firmware_of_another_protocol_version():
+@pytest.mark.parametrize("version", [M.PROTOCOL_VERSION - 1, M.PROTOCOL_VERSION + 1], ids=["older", "newer"])
+def test_refuses_a_firmware_of_another_protocol_version(version):
+    """An older firmware (protocol 1: gains without the command low-pass) or a newer one: nothing is sent."""
     H.require_pty()
-    peer = _ForeignDue()
+    peer = _ForeignDue(version)
     link = Link(open_port(peer.path))
     try:
-        with pytest.raises(DeployError, match="protocol version 2"):
+        with pytest.raises(DeployError, match=f"speaks protocol version {version}, this host speaks {M.PROTOCOL_VERSION}"):
             deploy(link, gains_message(io.recommended_gains(), io.load_scenario(
                 os.path.join(os.path.dirname(io.__file__), "data", "table4_set1.toml"))[1]), save=False)
         assert link.decoder.accepted == 0 and link.decoder.reasons["version"] > 0

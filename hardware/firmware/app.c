@@ -87,6 +87,7 @@ static void send_gains_ack(void)
     m.period_s = app.gs.gains.period_s;
     m.output_limit = app.gs.gains.output_limit;
     m.options = app.gs.gains.options;
+    memcpy(m.command_tau_s, app.gs.gains.command_tau_s, sizeof m.command_tau_s);
     m.crc = app.gs.crc;
     m.saved = app.gs.saved;
     uint8_t p[JAXAUV_MSG_GAINS_ACK_LEN];

@@ -23,6 +23,11 @@ void controller_refresh(const ctl_params_t *p, ctl_state_t *s)
     s->q2 = p->max_flow * p->max_flow;
     s->inv_q2 = 1.0f / s->q2;
     s->finite_q2 = fw_isfinite(s->q2) && fw_isfinite(s->inv_q2);
+    /* as the JAX forms them: Ts / (tau + Ts), then 1 - a (a true division: the divisor is not a constant) */
+    for (int i = 0; i < FW_AXES; i++) {
+        s->command_a[i] = p->pid.period / (p->command_tau[i] + p->pid.period);
+        s->command_b[i] = 1.0f - s->command_a[i];
+    }
 }
 
 FW_RAMFUNC void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl_in_t *in, ctl_out_t *out)
@@ -46,11 +51,16 @@ FW_RAMFUNC void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl
     }
     pid_out_t pout;
     pid_step(&p->pid, &s->pid, &pin, &pout);
-    /* hold the axes that saw a bad sample */
+    /* the command low-pass, then hold the axes that saw a bad sample (command included) */
     for (int i = 0; i < FW_AXES; i++) {
         if (!finite[i]) {
             s->pid.integrator[i] = old_integrator[i];
             s->pid.filter[i] = old_filter[i];
+        } else if (p->command_filter) {
+            /* two products, then their sum (no fused multiply-add: -ffp-contract=off, XLA's flags) */
+            float now = s->command_a[i] * pout.u[i];
+            float before = s->command_b[i] * s->command[i];
+            s->command[i] = now + before;
         } else {
             s->command[i] = pout.u[i];
         }

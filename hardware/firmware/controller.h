@@ -15,6 +15,10 @@ typedef struct {
     uint8_t mixer;                  /* 0 clip, 1 desaturate */
     uint8_t actuation;              /* 0 flow, 1 thrust */
     uint8_t derivative_on_measurement;
+    /* command low-pass c = a u + (1 - a) c, a = Ts / (tau + Ts), on each axis's saturated PID output;
+     * command_filter 0: none (the paper's controller; not the same as tau = 0, which turns -0 into +0) */
+    uint8_t command_filter;
+    float command_tau[FW_AXES]; /* time constants tau >= 0 [s] */
 } ctl_params_t;
 
 typedef struct {
@@ -25,6 +29,7 @@ typedef struct {
     float table_sq[FW_ROWS][FW_PUMPS]; /* squared flow ratios */
     float q2, inv_q2;                  /* Q_max^2 and its reciprocal */
     uint8_t finite_q2;                 /* both finite: then they turn +0 into +0 */
+    float command_a[FW_AXES], command_b[FW_AXES]; /* the low-pass's a and 1 - a */
 } ctl_state_t;
 
 typedef struct {

@@ -14,6 +14,8 @@ int gs_valid(const jaxauv_gains_set_t *g)
     for (int i = 0; i < FW_AXES; i++) {
         float nts = g->N[i] * g->period_s;
         if (!(nts > 0.0f && nts < 2.0f)) return 0;
+        /* one encoding of "no filter": all time constants 0 without the option bit (the range is checked above) */
+        if (!(g->options & JAXAUV_OPTION_COMMAND_FILTER) && g->command_tau_s[i] != 0.0f) return 0;
     }
     return 1;
 }
@@ -57,6 +59,8 @@ void gs_apply(const jaxauv_gains_set_t *g, ctl_params_t *c)
     c->mixer = (g->options & JAXAUV_OPTION_MIXER_DESATURATE) != 0;
     c->actuation = (g->options & JAXAUV_OPTION_ACTUATION_THRUST) != 0;
     c->pid.form = (g->options & JAXAUV_OPTION_FORM_PARALLEL) == 0;
+    c->command_filter = (g->options & JAXAUV_OPTION_COMMAND_FILTER) != 0;
+    for (int i = 0; i < FW_AXES; i++) c->command_tau[i] = g->command_tau_s[i];
 }
 
 void gs_from_params(const ctl_params_t *c, jaxauv_gains_set_t *g)
@@ -67,6 +71,7 @@ void gs_from_params(const ctl_params_t *c, jaxauv_gains_set_t *g)
         g->I[i] = c->pid.I[i];
         g->D[i] = c->pid.D[i];
         g->N[i] = c->pid.N[i];
+        g->command_tau_s[i] = c->command_filter ? c->command_tau[i] : 0.0f;
     }
     g->period_s = c->pid.period;
     g->output_limit = c->pid.output_limit[0];
@@ -74,5 +79,6 @@ void gs_from_params(const ctl_params_t *c, jaxauv_gains_set_t *g)
                            | (c->derivative_on_measurement ? JAXAUV_OPTION_DERIVATIVE_ON_MEASUREMENT : 0u)
                            | (c->mixer ? JAXAUV_OPTION_MIXER_DESATURATE : 0u)
                            | (c->actuation ? JAXAUV_OPTION_ACTUATION_THRUST : 0u)
-                           | (c->pid.form ? 0u : JAXAUV_OPTION_FORM_PARALLEL));
+                           | (c->pid.form ? 0u : JAXAUV_OPTION_FORM_PARALLEL)
+                           | (c->command_filter ? JAXAUV_OPTION_COMMAND_FILTER : 0u));
 }

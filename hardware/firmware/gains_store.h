@@ -9,7 +9,9 @@
 #include "jaxauv_protocol.h"
 
 #define GS_MAGIC 0x4A584753u /* "SGXJ" */
-#define GS_VERSION 1u
+/* 2: the GAINS_SET payload of protocol 2 (with the command low-pass); a block of another version is
+ * refused (the compiled-in defaults are used, saved = 0), never migrated */
+#define GS_VERSION 2u
 #define GS_BLOCK_SIZE (4u + 2u + JAXAUV_MSG_GAINS_SET_LEN + 2u)
 
 typedef struct {
@@ -26,7 +28,8 @@ typedef struct {
 void gs_init(const gs_params_t *p, gs_state_t *s, const uint8_t *block);
 /* CRC of a gains payload, as GAINS_ACK reports it */
 uint16_t gs_crc(const jaxauv_gains_set_t *g);
-/* 1 when the gains are finite, N Ts in (0, 2), period and limit > 0 */
+/* 1 when the gains are finite, N Ts in (0, 2), period and limit > 0, tau in [0, 60] s (all 0 without the
+ * command_filter option) */
 int gs_valid(const jaxauv_gains_set_t *g);
 /* the flash block for the gains in use */
 void gs_encode(const gs_state_t *s, uint8_t block[GS_BLOCK_SIZE]);

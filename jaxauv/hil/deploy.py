@@ -5,7 +5,7 @@ file and key, exit status 2): finite numbers, the five axes, P, I, D >= 0
 (the switching logic takes the command's sign as the direction: a negative
 gain reverses an axis), N Ts inside the derivative filter's stable range
 (0, 2), and the controller options the firmware supports (hard logic only;
-an output limit in (0, 1]).
+an output limit in (0, 1]; command low-pass time constants finite, in [0, 60] s).
 
 Then: the Due must answer in this host's protocol version and be disarmed;
 GAINS_SET, the GAINS_ACK read back is compared field by field and by CRC;
@@ -52,7 +52,12 @@ def validate(gains, scenario, path: str, scenario_path: str = "scenario") -> Non
         raise ConfigError(f"{scenario_path}: [controller] logic: the firmware runs the hard switching logic only, "
                           f"got {scenario.logic!r}")
     if scenario.command_filter is not None:
-        raise ConfigError(f"{scenario_path}: [controller] command_filter_s: the firmware has no command low-pass yet")
+        taus = np.broadcast_to(np.asarray(scenario.command_filter, np.float64), (5,))
+        for axis, tau in zip(AXES, taus):
+            # the link carries 0 to 60 s; 0 passes the axis's PID output through
+            if not (math.isfinite(tau) and 0.0 <= tau <= M.MAX_COMMAND_TAU_S):
+                raise ConfigError(f"{scenario_path}: [controller] command_filter_s: {axis}: the firmware takes a "
+                                  f"finite time constant in [0, {M.MAX_COMMAND_TAU_S:g}] s, got {tau}")
     limit = np.asarray(scenario.output_limit, np.float64).ravel()
     if not (np.all(limit == limit[0]) and 0 < limit[0] <= 1):
         raise ConfigError(f"{scenario_path}: [controller] output_limit: the firmware takes one limit in (0, 1], got {limit}")

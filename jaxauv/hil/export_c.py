@@ -30,7 +30,7 @@ import os
 import numpy as np
 
 MAGIC = 0x5647584A  # "JXGV"
-VERSION = 1
+VERSION = 2  # 2: the command low-pass (command_filter, command_tau) in the header
 MIN_TICKS = 2000
 ESTIMATORS_C = {"kalman": 0, "raw": 2}
 #: XLA flags under which the JAX float32 arithmetic is the C's, operation for operation: the backend at
@@ -42,7 +42,7 @@ XLA_EXACT_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_max_isa=AVX"
 CTL_PARAMS = [("P", 5, "f"), ("I", 5, "f"), ("D", 5, "f"), ("N", 5, "f"), ("table", 70, "f"),
               ("max_flow", 1, "f"), ("period", 1, "f"), ("output_limit", 5, "f"),
               ("mixer", 1, "u"), ("actuation", 1, "u"), ("form", 1, "u"), ("anti_windup", 1, "u"),
-              ("derivative_on_measurement", 1, "u")]
+              ("derivative_on_measurement", 1, "u"), ("command_filter", 1, "u"), ("command_tau", 5, "f")]
 EST_PARAMS = [("estimator", 1, "u"), ("attitude_filter", 1, "u"), ("attitude_gain", 1, "f"),
               ("attitude_period", 1, "f"), ("hampel_n_sigma", 1, "f"), ("hampel_lower", 1, "f"),
               ("hampel_upper", 1, "f"), ("hampel_floor", 1, "f"), ("angles", 3, "f"), ("mounts", 9, "f"),
@@ -79,7 +79,10 @@ def check_supported(scenario):
         raise ValueError("[controller] logic: the firmware runs the hard switching logic only, got "
                          f"{scenario.logic!r}")
     if scenario.command_filter is not None:
-        raise ValueError("[controller] command_filter_s: the firmware has no command low-pass yet")
+        taus = np.broadcast_to(np.asarray(scenario.command_filter, np.float64), (5,))
+        if not np.all(np.isfinite(taus) & (taus >= 0) & (taus <= 60.0)):
+            raise ValueError(f"[controller] command_filter_s: the firmware takes finite time constants in "
+                             f"[0, 60] s, got {taus}")
     s = scenario.sensors
     if s is None:
         raise ValueError("[sensors] enabled: the firmware estimates from raw readings; a scenario with perfect "
@@ -248,6 +251,9 @@ def _header_values(params, ctrl0, sens0, sensors, pipe_radius, ticks, measuremen
              output_limit=f32(params.output_limit), mixer=int(params.mixer == "desaturate"),
              actuation=int(params.actuation == "thrust"), form=int(params.form == "ideal"),
              anti_windup=int(params.anti_windup), derivative_on_measurement=int(params.derivative_on_measurement),
+             # None (no filter) is a flag, not tau = 0: the two differ in the sign of a zero command
+             command_filter=int(params.command_tau is not None),
+             command_tau=f32(np.zeros(5) if params.command_tau is None else params.command_tau),
              estimator=ESTIMATORS_C[sensors.estimator], attitude_filter=int(att is not None),
              attitude_gain=f32(1.0 if att is None else att.gain), attitude_period=f32(0.1 if att is None else att.period),
              hampel_n_sigma=f32(sensors.hampel.n_sigma), hampel_lower=f32(sensors.hampel.lower),
@@ -310,7 +316,8 @@ def gains_header(header: dict, source: str) -> str:
         f"             .form = {h['form']}u, .anti_windup = {h['anti_windup']}u, .angular = {{0, 0, 0, 0, 1}} }}, \\",
         f"    .table = {{ {rows} }}, \\".replace("\n", " \\\n"),
         f"    .max_flow = {_c_float(h['max_flow'][0])}, .mixer = {h['mixer']}u, .actuation = {h['actuation']}u, \\",
-        f"    .derivative_on_measurement = {h['derivative_on_measurement']}u }}",
+        f"    .derivative_on_measurement = {h['derivative_on_measurement']}u, \\",
+        f"    .command_filter = {h['command_filter']}u, .command_tau = {_c_list(h['command_tau'])} }}",
         "",
         "/* est_params_t initialiser (estimator.h) */",
         "#define JAXAUV_EST_PARAMS { \\",
@@ -356,6 +363,7 @@ def export(vehicle, gains, scenario, seed, ticks, source):
         raise ValueError("golden run produced non-finite pump flows; nothing written")
     summary = {
         "ticks": ticks, "seed": seed, "source": source, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "command_tau_s": None if params.command_tau is None else [float(x) for x in np.asarray(params.command_tau)],
         "faults": int(rec["ctl_faults"][-1, 0]),
         "saturated_ticks": int(np.sum(np.any(np.abs(rec["ctl_command"]) >= np.asarray(params.output_limit), axis=1))),
         "fix_invalid_ticks": int(np.sum(rec["est_fix_valid"] == 0)),

@@ -24,8 +24,9 @@ from __future__ import annotations
 
 import dataclasses
 
-PROTOCOL_VERSION = 1
-"""Version byte of every frame header; a peer with another version is refused."""
+PROTOCOL_VERSION = 2
+"""Version byte of every frame header; a peer with another version is refused.  2: GAINS_SET and
+GAINS_ACK carry the command low-pass (``command_tau_s`` and the ``command_filter`` option bit)."""
 
 HEADER_FORMAT = "<BBHB"
 """version u8 | msg_id u8 | seq u16 | len u8 (payload length in bytes)."""
@@ -115,9 +116,12 @@ NAK_REASON = {"unsupported": 1, "invalid_value": 2, "wrong_state": 3, "stale_seq
 MODE = {"tethered": 0, "onboard": 1}
 #: SENSORS.flags bits
 SENSOR_FLAGS = {"imu_stale": 1, "surge_valid": 2, "armed": 4, "failsafe": 8}
-#: GAINS_SET.options bits (the controller options the firmware supports; unset bits are the alternatives)
+#: GAINS_SET.options bits (the controller options the firmware supports; unset bits are the alternatives;
+#: command_filter unset: no command low-pass, the paper's controller, and command_tau_s must be all zero)
 GAIN_OPTIONS = {"anti_windup": 1, "derivative_on_measurement": 2, "mixer_desaturate": 4, "actuation_thrust": 8,
-                "form_parallel": 16}
+                "form_parallel": 16, "command_filter": 32}
+#: the largest command low-pass time constant the link carries [s]
+MAX_COMMAND_TAU_S = 60.0
 
 _GAINS_FIELDS = (
     Field("P", "f32", N_AXES, "1/error unit", "proportional gains, AXES order"),
@@ -127,6 +131,8 @@ _GAINS_FIELDS = (
     Field("period_s", "f32", 1, "s", "controller sample time Ts", low=0.0),
     Field("output_limit", "f32", 1, "-", "PID output saturation, fraction of full flow", low=0.0),
     Field("options", "u8", 1, "-", "GAIN_OPTIONS bits"),
+    Field("command_tau_s", "f32", N_AXES, "s", "command low-pass time constants (0 passes the PID output "
+          "through); all 0 without the command_filter option", low=0.0, high=MAX_COMMAND_TAU_S),
 )
 
 MESSAGES: tuple[MessageDef, ...] = (

@@ -170,8 +170,12 @@ class World:
 
         g = Gains(P=jnp.asarray(msg.P, self.dtype), I=jnp.asarray(msg.I, self.dtype),
                   D=jnp.asarray(msg.D, self.dtype), N=jnp.asarray(msg.N, self.dtype))
+        # the option bit, not the values, says whether there is a filter: tau = 0 passes u through but
+        # can turn a -0 command into +0, so "no filter" is not the same arithmetic as tau = 0
+        tau = (jnp.asarray(msg.command_tau_s, self.dtype) if msg.options & M.GAIN_OPTIONS["command_filter"]
+               else None)
         return dataclasses.replace(self.controller, gains=g,
-                                   output_limit=jnp.full((5,), msg.output_limit, self.dtype))
+                                   output_limit=jnp.full((5,), msg.output_limit, self.dtype), command_tau=tau)
 
 
 def options_bits(scenario) -> int:
@@ -182,13 +186,15 @@ def options_bits(scenario) -> int:
     bits |= o["mixer_desaturate"] if scenario.mixer == "desaturate" else 0
     bits |= o["actuation_thrust"] if scenario.actuation == "thrust" else 0
     bits |= o["form_parallel"] if scenario.form == "parallel" else 0
+    bits |= o["command_filter"] if scenario.command_filter is not None else 0
     return bits
 
 
 def gains_message(gains, scenario, *, seq: int = 0) -> P.GainsSet:
-    """GAINS_SET for gains and a scenario's controller options."""
+    """GAINS_SET for gains and a scenario's controller options (with its command low-pass, if any)."""
     f = lambda x: tuple(float(v) for v in np.asarray(x, np.float64))  # noqa: E731
     limit = np.asarray(scenario.output_limit, np.float64).ravel()
+    tau = np.zeros(5) if scenario.command_filter is None else np.broadcast_to(scenario.command_filter, (5,))
     return P.GainsSet(seq=seq, P=f(gains.P), I=f(gains.I), D=f(gains.D), N=f(gains.N),
                       period_s=float(np.asarray(scenario.control_period)), output_limit=float(limit[0]),
-                      options=options_bits(scenario))
+                      options=options_bits(scenario), command_tau_s=f(tau))

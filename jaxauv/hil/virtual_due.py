@@ -142,7 +142,9 @@ class Firmware:
         supported = sum(M.GAIN_OPTIONS.values())
         return (abs(msg.period_s - self.world.period) < 1e-6 and bool(np.all((nts > 0) & (nts < 2)))
                 and all(x >= 0 for x in msg.P + msg.I + msg.D) and 0 < msg.output_limit <= 1
-                and (msg.options & ~supported) == 0)
+                and (msg.options & ~supported) == 0
+                # one encoding of "no filter": the time constants are zero without the option bit
+                and (msg.options & M.GAIN_OPTIONS["command_filter"] or not any(msg.command_tau_s)))
 
     def handle(self, msg, now: float, decoder: P.Decoder):
         """(replies, events, stepped): stepped is True when a fresh stream frame arrived."""

@@ -19,7 +19,8 @@
         {0x1.ae89fa0000000p-1f, 0.0f, 0x1.0000000000000p+0f, 0x1.ae89fa0000000p-1f, 0x1.0000000000000p+0f, 0.0f, 0.0f}, \
         {0x1.ae89fa0000000p-1f, 0x1.0000000000000p+0f, 0.0f, 0x1.ae89fa0000000p-1f, 0.0f, 0x1.0000000000000p+0f, 0.0f} }, \
     .max_flow = 0x1.f751040000000p-16f, .mixer = 1u, .actuation = 1u, \
-    .derivative_on_measurement = 1u }
+    .derivative_on_measurement = 1u, \
+    .command_filter = 0u, .command_tau = {0.0f, 0.0f, 0.0f, 0.0f, 0.0f} }
 
 /* est_params_t initialiser (estimator.h) */
 #define JAXAUV_EST_PARAMS { \

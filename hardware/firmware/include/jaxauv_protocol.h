@@ -9,7 +9,7 @@
 #include <stdint.h>
 #include <string.h>
 
-#define JAXAUV_PROTOCOL_VERSION 1u
+#define JAXAUV_PROTOCOL_VERSION 2u
 #define JAXAUV_HEADER_SIZE 5u
 #define JAXAUV_CRC_SIZE 2u
 #define JAXAUV_MAX_PAYLOAD 255u
@@ -60,6 +60,7 @@
 #define JAXAUV_OPTION_MIXER_DESATURATE 4u
 #define JAXAUV_OPTION_ACTUATION_THRUST 8u
 #define JAXAUV_OPTION_FORM_PARALLEL 16u
+#define JAXAUV_OPTION_COMMAND_FILTER 32u
 
 /* CRC-16/MCRF4XX: reflected 0x1021, init 0xFFFF, no final xor; "123456789" -> 0x6F91 */
 static inline uint16_t jaxauv_crc16_byte(uint16_t crc, uint8_t byte)
@@ -386,8 +387,8 @@ static inline int jaxauv_disarm_valid(const jaxauv_disarm_t *m)
 
 /* GAINS_SET (id 7, host->due): Gains and options for the onboard controller (disarmed only). */
 #define JAXAUV_MSG_GAINS_SET_ID 7u
-#define JAXAUV_MSG_GAINS_SET_LEN 89u
-#define JAXAUV_MSG_GAINS_SET_CRC_EXTRA 0xC7u
+#define JAXAUV_MSG_GAINS_SET_LEN 109u
+#define JAXAUV_MSG_GAINS_SET_CRC_EXTRA 0xAFu
 typedef struct {
     uint16_t seq; /* header sequence number */
     float P[5]; /* [1/error unit] proportional gains, AXES order */
@@ -397,6 +398,7 @@ typedef struct {
     float period_s; /* [s] controller sample time Ts */
     float output_limit; /* [-] PID output saturation, fraction of full flow */
     uint8_t options; /* [-] GAIN_OPTIONS bits */
+    float command_tau_s[5]; /* [s] command low-pass time constants (0 passes the PID output through); all 0 without the command_filter option */
 } jaxauv_gains_set_t;
 
 static inline void jaxauv_gains_set_pack(const jaxauv_gains_set_t *m, uint8_t *p)
@@ -424,6 +426,11 @@ static inline void jaxauv_gains_set_pack(const jaxauv_gains_set_t *m, uint8_t *p
     jaxauv_put_f32(p + 80, m->period_s);
     jaxauv_put_f32(p + 84, m->output_limit);
     jaxauv_put_u8(p + 88, m->options);
+    jaxauv_put_f32(p + 89, m->command_tau_s[0]);
+    jaxauv_put_f32(p + 93, m->command_tau_s[1]);
+    jaxauv_put_f32(p + 97, m->command_tau_s[2]);
+    jaxauv_put_f32(p + 101, m->command_tau_s[3]);
+    jaxauv_put_f32(p + 105, m->command_tau_s[4]);
 }
 
 static inline void jaxauv_gains_set_unpack(const uint8_t *p, uint16_t seq, jaxauv_gains_set_t *m)
@@ -452,6 +459,11 @@ static inline void jaxauv_gains_set_unpack(const uint8_t *p, uint16_t seq, jaxau
     m->period_s = jaxauv_get_f32(p + 80);
     m->output_limit = jaxauv_get_f32(p + 84);
     m->options = jaxauv_get_u8(p + 88);
+    m->command_tau_s[0] = jaxauv_get_f32(p + 89);
+    m->command_tau_s[1] = jaxauv_get_f32(p + 93);
+    m->command_tau_s[2] = jaxauv_get_f32(p + 97);
+    m->command_tau_s[3] = jaxauv_get_f32(p + 101);
+    m->command_tau_s[4] = jaxauv_get_f32(p + 105);
 }
 
 /* 1 when every field is in range (finite floats, bools 0/1, declared limits), else 0 */
@@ -480,7 +492,22 @@ static inline int jaxauv_gains_set_valid(const jaxauv_gains_set_t *m)
         && jaxauv_finite(m->period_s)
         && m->period_s >= 0.0f
         && jaxauv_finite(m->output_limit)
-        && m->output_limit >= 0.0f;
+        && m->output_limit >= 0.0f
+        && jaxauv_finite(m->command_tau_s[0])
+        && m->command_tau_s[0] >= 0.0f
+        && m->command_tau_s[0] <= 60.0f
+        && jaxauv_finite(m->command_tau_s[1])
+        && m->command_tau_s[1] >= 0.0f
+        && m->command_tau_s[1] <= 60.0f
+        && jaxauv_finite(m->command_tau_s[2])
+        && m->command_tau_s[2] >= 0.0f
+        && m->command_tau_s[2] <= 60.0f
+        && jaxauv_finite(m->command_tau_s[3])
+        && m->command_tau_s[3] >= 0.0f
+        && m->command_tau_s[3] <= 60.0f
+        && jaxauv_finite(m->command_tau_s[4])
+        && m->command_tau_s[4] >= 0.0f
+        && m->command_tau_s[4] <= 60.0f;
 }
 
 /* GAINS_GET (id 8, host->due): Ask for GAINS_ACK (the gains in use) and STATUS. */
@@ -512,8 +539,8 @@ static inline int jaxauv_gains_get_valid(const jaxauv_gains_get_t *m)
 
 /* GAINS_ACK (id 9, due->host): The gains in use, read back. */
 #define JAXAUV_MSG_GAINS_ACK_ID 9u
-#define JAXAUV_MSG_GAINS_ACK_LEN 92u
-#define JAXAUV_MSG_GAINS_ACK_CRC_EXTRA 0xD9u
+#define JAXAUV_MSG_GAINS_ACK_LEN 112u
+#define JAXAUV_MSG_GAINS_ACK_CRC_EXTRA 0xDBu
 typedef struct {
     uint16_t seq; /* header sequence number */
     float P[5]; /* [1/error unit] proportional gains, AXES order */
@@ -523,6 +550,7 @@ typedef struct {
     float period_s; /* [s] controller sample time Ts */
     float output_limit; /* [-] PID output saturation, fraction of full flow */
     uint8_t options; /* [-] GAIN_OPTIONS bits */
+    float command_tau_s[5]; /* [s] command low-pass time constants (0 passes the PID output through); all 0 without the command_filter option */
     uint16_t crc; /* [-] CRC-16/MCRF4XX of the gains payload (the fields above) */
     uint8_t saved; /* [-] whether they are the ones in the flash store */
 } jaxauv_gains_ack_t;
@@ -552,8 +580,13 @@ static inline void jaxauv_gains_ack_pack(const jaxauv_gains_ack_t *m, uint8_t *p
     jaxauv_put_f32(p + 80, m->period_s);
     jaxauv_put_f32(p + 84, m->output_limit);
     jaxauv_put_u8(p + 88, m->options);
-    jaxauv_put_u16(p + 89, m->crc);
-    jaxauv_put_u8(p + 91, m->saved);
+    jaxauv_put_f32(p + 89, m->command_tau_s[0]);
+    jaxauv_put_f32(p + 93, m->command_tau_s[1]);
+    jaxauv_put_f32(p + 97, m->command_tau_s[2]);
+    jaxauv_put_f32(p + 101, m->command_tau_s[3]);
+    jaxauv_put_f32(p + 105, m->command_tau_s[4]);
+    jaxauv_put_u16(p + 109, m->crc);
+    jaxauv_put_u8(p + 111, m->saved);
 }
 
 static inline void jaxauv_gains_ack_unpack(const uint8_t *p, uint16_t seq, jaxauv_gains_ack_t *m)
@@ -582,8 +615,13 @@ static inline void jaxauv_gains_ack_unpack(const uint8_t *p, uint16_t seq, jaxau
     m->period_s = jaxauv_get_f32(p + 80);
     m->output_limit = jaxauv_get_f32(p + 84);
     m->options = jaxauv_get_u8(p + 88);
-    m->crc = jaxauv_get_u16(p + 89);
-    m->saved = jaxauv_get_u8(p + 91);
+    m->command_tau_s[0] = jaxauv_get_f32(p + 89);
+    m->command_tau_s[1] = jaxauv_get_f32(p + 93);
+    m->command_tau_s[2] = jaxauv_get_f32(p + 97);
+    m->command_tau_s[3] = jaxauv_get_f32(p + 101);
+    m->command_tau_s[4] = jaxauv_get_f32(p + 105);
+    m->crc = jaxauv_get_u16(p + 109);
+    m->saved = jaxauv_get_u8(p + 111);
 }
 
 /* 1 when every field is in range (finite floats, bools 0/1, declared limits), else 0 */
@@ -613,6 +651,21 @@ static inline int jaxauv_gains_ack_valid(const jaxauv_gains_ack_t *m)
         && m->period_s >= 0.0f
         && jaxauv_finite(m->output_limit)
         && m->output_limit >= 0.0f
+        && jaxauv_finite(m->command_tau_s[0])
+        && m->command_tau_s[0] >= 0.0f
+        && m->command_tau_s[0] <= 60.0f
+        && jaxauv_finite(m->command_tau_s[1])
+        && m->command_tau_s[1] >= 0.0f
+        && m->command_tau_s[1] <= 60.0f
+        && jaxauv_finite(m->command_tau_s[2])
+        && m->command_tau_s[2] >= 0.0f
+        && m->command_tau_s[2] <= 60.0f
+        && jaxauv_finite(m->command_tau_s[3])
+        && m->command_tau_s[3] >= 0.0f
+        && m->command_tau_s[3] <= 60.0f
+        && jaxauv_finite(m->command_tau_s[4])
+        && m->command_tau_s[4] >= 0.0f
+        && m->command_tau_s[4] <= 60.0f
         && m->saved <= 1u;
 }
 

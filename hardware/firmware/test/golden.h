@@ -24,6 +24,8 @@ typedef struct {
     uint32_t form;
     uint32_t anti_windup;
     uint32_t derivative_on_measurement;
+    uint32_t command_filter;
+    float command_tau[5];
     uint32_t estimator;
     uint32_t attitude_filter;
     float attitude_gain;
@@ -58,7 +60,7 @@ typedef struct {
     float est0_attitude0[3];
     uint32_t est0_tick;
 } golden_header_t;
-_Static_assert(sizeof(golden_header_t) == 205 * 4, "golden_header_t layout");
+_Static_assert(sizeof(golden_header_t) == 211 * 4, "golden_header_t layout");
 
 typedef struct {
     float raw_attitude[3];
@@ -85,6 +87,6 @@ typedef struct {
 _Static_assert(sizeof(golden_record_t) == 75 * 4, "golden_record_t layout");
 
 #define GOLDEN_MAGIC 0x5647584Au
-#define GOLDEN_VERSION 1u
+#define GOLDEN_VERSION 2u /* 2: the command low-pass in the header */
 
 #endif

@@ -11,6 +11,7 @@ void golden_params(const golden_header_t *h, ctl_params_t *cp, est_params_t *ep)
     for (int i = 0; i < FW_AXES; i++) {
         cp->pid.P[i] = h->P[i]; cp->pid.I[i] = h->I[i]; cp->pid.D[i] = h->D[i]; cp->pid.N[i] = h->N[i];
         cp->pid.output_limit[i] = h->output_limit[i];
+        cp->command_tau[i] = h->command_tau[i];
         cp->pid.angular[i] = i == 4;
     }
     cp->pid.period = h->period;
@@ -21,6 +22,7 @@ void golden_params(const golden_header_t *h, ctl_params_t *cp, est_params_t *ep)
     cp->mixer = (uint8_t)h->mixer;
     cp->actuation = (uint8_t)h->actuation;
     cp->derivative_on_measurement = (uint8_t)h->derivative_on_measurement;
+    cp->command_filter = (uint8_t)h->command_filter;
 
     memset(ep, 0, sizeof *ep);
     ep->estimator = (uint8_t)h->estimator;

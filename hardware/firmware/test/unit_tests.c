@@ -91,7 +91,80 @@ static void test_gains_store(void)
     gs_apply(&p.defaults, &c);
     jaxauv_gains_set_t back;
     gs_from_params(&c, &back);
-    CHECK(gs_crc(&back) == gs_crc(&p.defaults));
+    CHECK(gs_crc(&back) == gs_crc(&p.defaults) && !c.command_filter);
+    /* the command low-pass: time constants without the option bit are refused (one "no filter" encoding) */
+    g = p.defaults;
+    g.command_tau_s[1] = 0.2f;
+    CHECK(!gs_valid(&g));
+    g.options |= JAXAUV_OPTION_COMMAND_FILTER;
+    CHECK(gs_valid(&g));
+    g.command_tau_s[3] = 61.0f; /* beyond the link's 60 s */
+    CHECK(!gs_valid(&g));
+    g.command_tau_s[3] = -1.0f;
+    CHECK(!gs_valid(&g));
+    g.command_tau_s[3] = 0.0f; /* 0: pass-through, valid */
+    CHECK(gs_valid(&g));
+    memset(&c, 0, sizeof c);
+    gs_apply(&g, &c);
+    CHECK(c.command_filter == 1 && c.command_tau[1] == 0.2f && c.command_tau[0] == 0.0f);
+    gs_from_params(&c, &back);
+    CHECK(gs_crc(&back) == gs_crc(&g) && gs_crc(&g) != gs_crc(&p.defaults));
+    /* and survive the flash block */
+    s.gains = g;
+    s.crc = gs_crc(&g);
+    gs_encode(&s, block);
+    gs_init(&p, &t, block);
+    CHECK(t.saved && t.crc == s.crc && t.gains.command_tau_s[1] == 0.2f
+          && (t.gains.options & JAXAUV_OPTION_COMMAND_FILTER));
+    /* a block of the previous layout (version 1, no time constants) is refused, not migrated: the defaults */
+    jaxauv_put_u16(block + 4, 1u);
+    jaxauv_put_u16(block + GS_BLOCK_SIZE - 2u, jaxauv_crc16(0xFFFFu, block, GS_BLOCK_SIZE - 2u));
+    gs_init(&p, &t, block);
+    CHECK(!t.saved && t.crc == gs_crc(&p.defaults));
+}
+
+/* the controller's command low-pass on one axis, against the recurrence written out (host float32) */
+static void test_command_filter(void)
+{
+    ctl_params_t p;
+    memset(&p, 0, sizeof p);
+    for (int i = 0; i < FW_AXES; i++) {
+        p.pid.P[i] = 1.0f; p.pid.N[i] = 10.0f; p.pid.output_limit[i] = 1.0f; p.pid.angular[i] = i == 4;
+        p.command_tau[i] = 0.1f * (float)(i + 1);
+    }
+    p.pid.period = 0.1f;
+    p.max_flow = 1.0f;
+    for (int r = 0; r < FW_ROWS; r++) p.table[r][r % FW_PUMPS] = 1.0f;
+    p.command_filter = 1;
+    p.command_tau[2] = 0.0f; /* pass-through */
+    ctl_state_t s, raw;
+    controller_init(&p, &s, NULL);
+    ctl_params_t q = p;
+    q.command_filter = 0;
+    controller_init(&q, &raw, NULL);
+    ctl_in_t in = {{0.5f, -0.25f, 0.125f, 0.0f, 0.75f}, {0}};
+    ctl_out_t out;
+    float c[FW_AXES] = {0};
+    int exact = 1;
+    for (int k = 0; k < 20; k++) {
+        if (k == 10) in.setpoint[0] = -0.3f;
+        controller_step(&p, &s, &in, &out);
+        controller_step(&q, &raw, &in, &out);
+        for (int i = 0; i < FW_AXES; i++) {
+            volatile float a = 0.1f / (p.command_tau[i] + 0.1f), b = 1.0f - a;
+            volatile float now = a * raw.command[i], before = b * c[i];
+            c[i] = now + before;
+            exact &= memcmp(&c[i], &s.command[i], sizeof c[i]) == 0;
+        }
+    }
+    CHECK(exact);
+    CHECK(s.command[2] == raw.command[2]); /* tau = 0 passes u through */
+    CHECK(s.command[0] != raw.command[0] && s.command[4] < raw.command[4]);
+    /* a NaN measurement holds the filtered command */
+    float held = s.command[1];
+    in.measurement[1] = NAN;
+    controller_step(&p, &s, &in, &out);
+    CHECK(s.command[1] == held && s.faults == 1);
 }
 
 static void test_framing(void)
@@ -303,6 +376,7 @@ int main(void)
     test_unpacked_triangle();
     test_failsafe();
     test_gains_store();
+    test_command_filter();
     test_framing();
     printf("unit: %d checks, %d failed\n", checks, failed);
     /* a frame for the Python decoder: ACTUATORS seq 77 */
