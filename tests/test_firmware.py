@@ -425,6 +425,8 @@ def test_pil_equals_simulate(pil_run):
     assert dpos <= 1e-4 and dang <= 1e-3
     assert np.ptp(sim["y_m"]) > 0.05  # the vehicle moved: the comparison is of a real manoeuvre
     assert stats["firmware_vs_jax_measurement_max_abs"] == 0.0  # onboard estimate: the JAX one, to the bit
+    # every duty the firmware sent is JAX's flow / Q_max to the bit, so the plant ran on JAX's flows
+    assert stats["firmware_vs_jax_duty_mismatches"] == 0 and stats["firmware_vs_jax_flow_max_abs_m3ps"] == 0.0
     pm = json.loads((pil_run / "pil" / "metrics.json").read_text())
     sm = json.loads((pil_run / "sim" / "metrics.json").read_text())
     for axis in ("sway", "heave", "pitch", "yaw"):

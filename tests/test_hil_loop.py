@@ -341,6 +341,38 @@ def test_firmware_rules_without_io(world):
     assert nak.reason == M.NAK_REASON["wrong_state"] and not stepped and fw.duty == (0.0,) * 7
 
 
+def test_firmware_command_filter_without_io(world):
+    """The emulated firmware takes the command low-pass from GAINS_SET: time constants without the option
+    bit are refused, with it the controller it runs is the scenario's controller with that filter, step for
+    step to the bit, and clearing the bit brings back the unfiltered controller."""
+    import jax.numpy as jnp
+
+    from jaxauv.hil.virtual_due import Firmware
+
+    fw, d = Firmware(world), P.Decoder()
+    bit = M.GAIN_OPTIONS["command_filter"]
+    good = world.gains_message()
+    plain = dataclasses.replace(good, options=good.options & ~bit, command_tau_s=(0.0,) * 5)
+    tau = (0.1, 0.25, 0.4, 0.15, 0.3)
+    (nak,), _, _ = fw.handle(dataclasses.replace(plain, command_tau_s=tau), 0.0, d)
+    assert isinstance(nak, P.Nak) and nak.reason == M.NAK_REASON["invalid_value"]
+    (ack,), _, _ = fw.handle(dataclasses.replace(plain, options=plain.options | bit, command_tau_s=tau), 0.0, d)
+    assert isinstance(ack, P.GainsAck) and ack.command_tau_s == tuple(float(np.float32(t)) for t in tau)
+    want = dataclasses.replace(world.controller, command_tau=jnp.asarray(tau, world.dtype))
+    assert np.array_equal(fw.controller.command_tau, want.command_tau)
+    s_fw = s_want = s_raw = world.controller_state0
+    sp = jnp.asarray([0.1, 0.05, -0.05, 0.1, -0.2], world.dtype)
+    meas = jnp.zeros(5, world.dtype)
+    for _ in range(5):
+        s_fw, f_fw = world.control(s_fw, sp, meas, fw.controller)
+        s_want, f_want = world.control(s_want, sp, meas, want)
+        s_raw, f_raw = world.control(s_raw, sp, meas)
+        assert np.array_equal(f_fw, f_want) and np.array_equal(s_fw.command, s_want.command)
+    assert not np.array_equal(s_fw.command, s_raw.command)  # the filter acted
+    (ack,), _, _ = fw.handle(plain, 0.0, d)
+    assert fw.controller.command_tau is None and not ack.options & bit
+
+
 def test_realtime_scheduling_is_asked_for_and_reported_truthfully():
     # in a child process: SCHED_FIFO must not leak into this test run
     code = ("import os, threading, time\n"

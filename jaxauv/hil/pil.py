@@ -8,8 +8,13 @@ simulator's own sensor model and noise stream, so the run is the same as
 ``jaxauv simulate``), sends SETPOINT and SENSORS frames over the emulated
 UART, and drives the plant with the pump duties of the firmware's ACTUATORS
 reply.  The host also runs the same estimator and controller in JAX beside
-it (the "shadow"), for the columns ACTUATORS does not carry (the per-axis
-commands, whether the sonars gave a fix) and as a live check of the firmware.
+it (the "shadow", its parameters run-time arguments as in the golden run),
+for the columns ACTUATORS does not carry (the per-axis commands, whether the
+sonars gave a fix) and as a live check of the firmware: a duty that is not the
+shadow's flow / Q_max to the bit is counted (``firmware_vs_jax_duty_mismatches``).
+Where it is, the plant gets the shadow's flow, the flow that duty came from;
+duty Q_max would lose the flow's last bits, which the closed loop can grow
+into a trajectory apart from ``simulate``'s.
 
 The image is built for the scenario (its gains header from
 :func:`jaxauv.hil.export_c.firmware_header`), so the firmware's compiled-in
@@ -212,12 +217,18 @@ def run_pil(vehicle, gains, scenario, seed, workdir, *, failsafe=False, progress
     current, dt = scenario.current.astype(dtype), scenario.dt.astype(dtype)
 
     @eqx.filter_jit
-    def sense(sens, plant, noise_k, ctrl, sp):
+    def _sense(params, sensors, pipe, sens, plant, noise_k, ctrl, sp):
         sens, raw = sensors_measure(sensors, sens, (plant, pipe), noise=noise_k)
         sens, (meas, info) = sensors_estimate(sensors, sens, raw, pipe)
         ctrl, flows = controller_step(params, ctrl, sp, meas)
         clearance = wall_clearance(pipe, vehicle.radius, plant.eta, vehicle.length)
         return sens, raw, ctrl, meas, flows, info.fix_valid, clearance
+
+    def sense(sens, plant, noise_k, ctrl, sp):
+        # the controller's and the chain's parameters as run-time arguments, as the golden run has them:
+        # closed over, XLA would fold them as constants (x / c -> x (1/c)) and the shadow would part
+        # from the firmware in the last bits
+        return _sense(params, sensors, pipe, sens, plant, noise_k, ctrl, sp)
 
     @eqx.filter_jit
     def advance(plant, flows):
@@ -238,7 +249,7 @@ def run_pil(vehicle, gains, scenario, seed, workdir, *, failsafe=False, progress
         link.wait(lambda m: isinstance(m, P.Status), timeout=20.0)  # booted
         link.send(P.Arm(seq=1, mode=MODE["onboard"]))
         link.wait(lambda m: isinstance(m, P.Status) and m.state == STATE["armed"], timeout=10.0)
-        faults = 0
+        faults = duty_mismatches = 0
         for k in range(scenario.ticks):
             seq = (k + 1) & 0xFFFF
             sens, raw, ctrl, meas, shadow_flows, fix_valid, clear = sense(
@@ -250,7 +261,15 @@ def run_pil(vehicle, gains, scenario, seed, workdir, *, failsafe=False, progress
             rtt.append(time.monotonic() - t0)
             if not act.armed:
                 raise RuntimeError(f"tick {k}: the firmware is not armed (state {act.state})")
-            flows = (np.asarray(act.duty, np.float32) * max_flow).astype(np.float32)
+            # the flow whose duty the firmware sent: duty Q_max loses the flow's last bits on the way
+            # back, which the loop can amplify (a sonar's millimetre flips) into a trajectory that
+            # parts from simulate's; so where JAX's own flow gives the firmware's duty to the bit, the
+            # plant gets that flow (the same duty, the same pump command), else duty Q_max (counted)
+            duty = np.asarray(act.duty, np.float32)
+            shadow = np.asarray(shadow_flows)
+            same = (shadow.dtype == np.float32) & (np.clip(shadow / max_flow, np.float32(0), np.float32(1)) == duty)
+            flows = np.where(same, shadow, duty * max_flow).astype(np.float32)
+            duty_mismatches += int(np.sum(~same))
             faults = act.faults
             for name, v in (("eta", plant.eta), ("nu", plant.nu), ("meas", act.measurement),
                             ("cmd", ctrl.command), ("flows", flows), ("pump", plant.flows), ("clear", clear),
@@ -280,6 +299,7 @@ def run_pil(vehicle, gains, scenario, seed, workdir, *, failsafe=False, progress
         "round_trip_ms_median": float(np.median(rtt) * 1e3), "round_trip_ms_p99": float(np.percentile(rtt, 99) * 1e3),
         "firmware_vs_jax_measurement_max_abs": float(np.max(np.abs(arr["meas"] - arr["shadow_meas"]))),
         "firmware_vs_jax_flow_max_abs_m3ps": float(np.max(np.abs(arr["flows"] - arr["shadow_flows"]))),
+        "firmware_vs_jax_duty_mismatches": duty_mismatches,
         "image_size": sizes.strip().splitlines()[-1].split()[:3],
     })
     return traj, stats
