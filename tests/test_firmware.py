@@ -118,6 +118,26 @@ def test_golden_layout_is_the_c_header():
         assert got == [(ctype[k], n, str(c) if c > 1 else "") for n, c, k in fields]
 
 
+def test_pid_outputs_recover_the_filtered_pid_output():
+    """The coverage check's inverse of the command low-pass: float32 filtered commands of known PID outputs
+    give those outputs back to a few float32 roundings over a (and the commands themselves without it)."""
+    from jaxauv.hil.export_c import pid_outputs
+
+    rng = np.random.default_rng(3)
+    u = np.clip(rng.normal(0.0, 1.0, (300, 5)), -1, 1).astype(np.float32)
+    tau = np.float32([0.1, 0.25, 0.0, 2.0, 60.0])
+    period = np.float32(0.1)
+    a = period / (tau + period)
+    c, prev = np.empty_like(u), np.float32([0.5, -0.5, 0.0, 0.25, 1.0])
+    for k in range(len(u)):
+        prev = c[k] = a * u[k] + (np.float32(1) - a) * prev
+    h = {"command_filter": 1, "command_tau": tau, "period": period,
+         "ctl0_command": np.float32([0.5, -0.5, 0.0, 0.25, 1.0])}
+    err = np.abs(pid_outputs(h, c) - u)
+    assert np.all(err <= 2 * np.finfo(np.float32).eps / a) and err[:, 2].max() == 0
+    assert np.array_equal(pid_outputs(dict(h, command_filter=0), c), c)
+
+
 def test_export_c_refuses_what_the_firmware_lacks(tmp_path, monkeypatch, capsys):
     from jaxauv.cli import main
 
@@ -135,16 +155,20 @@ def test_export_c_refuses_what_the_firmware_lacks(tmp_path, monkeypatch, capsys)
 
 def test_golden_run_reaches_every_branch(golden):
     """The vectors exercise saturation, the yaw wrap, lost fixes and non-finite inputs (else 0 mismatches says little)."""
-    from jaxauv.hil.export_c import HEADER, RECORD, _dtype
+    from jaxauv.hil.export_c import HEADER, RECORD, _dtype, pid_outputs
 
     s = json.loads((golden / "golden.json").read_text())
     assert s["ticks"] >= 2000 and s["xla_flags"]
     blob = (golden / "golden.bin").read_bytes()
     hd = _dtype(HEADER)
+    h = np.frombuffer(blob[:hd.itemsize], hd)[0]
     rec = np.frombuffer(blob[hd.itemsize:], _dtype(RECORD))
     assert len(rec) == s["ticks"]
     cmd, integ = rec["ctl_command"], rec["ctl_integrator"]
-    saturated = np.abs(cmd) >= 1.0
+    # the PID outputs at their limit (with a command low-pass its output only nears it: the PID's
+    # output is recovered from the recorded commands)
+    saturated = np.abs(pid_outputs(h, cmd)) >= 1.0 - 1e-4
+    assert s["saturated_ticks"] == int(np.sum(saturated.any(axis=1))) > 100
     assert saturated.sum() > 500
     # anti-windup: on some saturated ticks an integrator with a non-zero gain is frozen
     frozen = saturated[1:] & (np.diff(integ, axis=0) == 0) & (np.arange(5) != 2)
@@ -195,7 +219,9 @@ def test_goldens_cover_the_command_filter_both_ways(goldens):
         runs[k] = tau, np.frombuffer(blob[hd.itemsize:], _dtype(RECORD))["ctl_command"], h
     (tau, cmd, h), = [v for v in runs.values() if v[0] is not None]
     (_, raw, _), = [v for v in runs.values() if v[0] is None]
-    assert min(tau) > 0 and len(set(tau)) == 5
+    assert min(tau) > 0
+    if runs["alt"][0] is not None:  # the default has no filter: the alt run's differs per axis
+        assert tau == [float(np.float32(t)) for t in ALT_COMMAND_TAU] and len(set(tau)) == 5
     # c[k] - c[k-1] = a (u[k] - c[k-1]) with |u|, |c| <= limit: no step beyond 2 a limit, a = Ts / (tau + Ts);
     # the saturated PID outputs of the unfiltered run swing further on every axis
     bound = 2 * h["output_limit"] * h["period"][0] / (np.float64(tau) + h["period"][0])
@@ -264,8 +290,8 @@ def test_m3_golden_under_qemu(goldens, build_dir, which):
 def test_m3_instructions_per_step(golden, build_dir):
     """Instructions per estimator + controller step on the M3 (QEMU -icount, deterministic): the stages
     partition the step, fw_sqrtf beats newlib's, and regression bounds just above the measured figures
-    (16.2k mean, 18.1k worst at -O3): the mean within the issue's 16.8k (200 us at 84 MHz, one
-    instruction a cycle), the worst step not."""
+    (16.2k mean, 18.1k worst at -O3; 16.78k and 18.84k with a command low-pass of 0.3 s): the mean
+    within the issue's 16.8k (200 us at 84 MHz, one instruction a cycle), the worst step not."""
     need("make", "arm-none-eabi-gcc", "qemu-system-arm")
     r = make(f"BUILD={build_dir}", "m3-bench", f"GOLDEN={golden}")
     m = re.search(r"estimator (\d+)/(\d+), controller (\d+)/(\d+), both (\d+)/(\d+)", r.stdout)
@@ -284,7 +310,10 @@ def test_m3_instructions_per_step(golden, build_dir):
                                        r.stdout).groups()]
     assert all(200 < x < 4000 for x in proto)
     assert both <= 16800  # the target, 200 us at 84 MHz
-    assert worst <= 18300  # a regression bound (measured 18.12k)
+    # a regression bound (measured 18.12k; with a command low-pass 18.6-18.84k: its three float
+    # operations per axis on the worst step's unsaturated axes)
+    filtered = json.loads((golden / "golden.json").read_text())["command_tau_s"] is not None
+    assert worst <= (19000 if filtered else 18300)
     # the worst step's own stages, from the same SysTick counts, partition it exactly
     w = re.search(r"bench: worst step, tick (\d+):((?: \d+){10})", r.stdout)
     assert w and sum(int(x) for x in w.group(2).split()) == worst

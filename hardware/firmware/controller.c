@@ -27,6 +27,8 @@ void controller_refresh(const ctl_params_t *p, ctl_state_t *s)
     for (int i = 0; i < FW_AXES; i++) {
         s->command_a[i] = p->pid.period / (p->command_tau[i] + p->pid.period);
         s->command_b[i] = 1.0f - s->command_a[i];
+        s->command_al[i] = s->command_a[i] * p->pid.output_limit[i];
+        s->memo_valid[i] = 0;
     }
 }
 
@@ -57,10 +59,22 @@ FW_RAMFUNC void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl
             s->pid.integrator[i] = old_integrator[i];
             s->pid.filter[i] = old_filter[i];
         } else if (p->command_filter) {
-            /* two products, then their sum (no fused multiply-add: -ffp-contract=off, XLA's flags) */
-            float now = s->command_a[i] * pout.u[i];
-            float before = s->command_b[i] * s->command[i];
-            s->command[i] = now + before;
+            uint32_t ub = fw_bits(pout.u[i]), cb = fw_bits(s->command[i]);
+            if (s->memo_valid[i] && ub == s->memo_u[i] && cb == s->memo_c[i]) {
+                s->command[i] = fw_from_bits(s->memo_out[i]); /* the same inputs: the same result */
+            } else {
+                /* two products, then their sum (no fused multiply-add: -ffp-contract=off, XLA's flags);
+                 * a saturated u is +-limit, and a (-limit) = -(a limit) exactly: the product is known */
+                float now = (ub & 0x7fffffffu) == fw_bits(p->pid.output_limit[i])
+                                ? fw_from_bits(fw_bits(s->command_al[i]) ^ (ub & 0x80000000u))
+                                : s->command_a[i] * pout.u[i];
+                float before = s->command_b[i] * s->command[i];
+                s->command[i] = now + before;
+                s->memo_u[i] = ub;
+                s->memo_c[i] = cb;
+                s->memo_out[i] = fw_bits(s->command[i]);
+                s->memo_valid[i] = 1;
+            }
         } else {
             s->command[i] = pout.u[i];
         }

@@ -30,6 +30,11 @@ typedef struct {
     float q2, inv_q2;                  /* Q_max^2 and its reciprocal */
     uint8_t finite_q2;                 /* both finite: then they turn +0 into +0 */
     float command_a[FW_AXES], command_b[FW_AXES]; /* the low-pass's a and 1 - a */
+    float command_al[FW_AXES];                    /* a times the output limit: a u for a saturated u */
+    /* the low-pass's last inputs and output per axis (bits; memo_valid 0 after a refresh): the same
+     * u and c give the same a u + (1 - a) c, as on a saturated axis at the filter's fixed point */
+    uint32_t memo_u[FW_AXES], memo_c[FW_AXES], memo_out[FW_AXES];
+    uint8_t memo_valid[FW_AXES];
 } ctl_state_t;
 
 typedef struct {

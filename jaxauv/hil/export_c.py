@@ -276,6 +276,20 @@ def _header_values(params, ctrl0, sens0, sensors, pipe_radius, ticks, measuremen
     return v
 
 
+def pid_outputs(header, commands):
+    """The saturated PID outputs (ticks, 5) behind recorded commands, float64: the commands themselves
+    without the command low-pass, else u[k] = (c[k] - (1 - a) c[k-1]) / a, a = Ts / (tau + Ts), from the
+    header's ``ctl0_command`` on (good to a few float32 roundings over a; wrong on the ticks an axis
+    held its command, a handful).  For the coverage checks: whether the PIDs saturated."""
+    c = np.asarray(commands, np.float64)
+    if not int(np.asarray(header["command_filter"]).ravel()[0]):
+        return c
+    period = float(np.asarray(header["period"]).ravel()[0])
+    a = period / (np.asarray(header["command_tau"], np.float64).ravel() + period)
+    before = np.concatenate([np.asarray(header["ctl0_command"], np.float64).reshape(1, 5), c[:-1]])
+    return (c - (1 - a) * before) / a
+
+
 def golden_bytes(header: dict, records: dict) -> bytes:
     """The golden file: header fields then the records, in :data:`HEADER` / :data:`RECORD` order."""
     h = np.zeros(1, _dtype(HEADER))
@@ -365,7 +379,9 @@ def export(vehicle, gains, scenario, seed, ticks, source):
         "ticks": ticks, "seed": seed, "source": source, "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "command_tau_s": None if params.command_tau is None else [float(x) for x in np.asarray(params.command_tau)],
         "faults": int(rec["ctl_faults"][-1, 0]),
-        "saturated_ticks": int(np.sum(np.any(np.abs(rec["ctl_command"]) >= np.asarray(params.output_limit), axis=1))),
+        # the PID outputs at their limit (behind the command low-pass, if any: its output only nears it)
+        "saturated_ticks": int(np.sum(np.any(np.abs(pid_outputs(hv, rec["ctl_command"]))
+                                             >= np.asarray(params.output_limit) * (1 - 1e-4), axis=1))),
         "fix_invalid_ticks": int(np.sum(rec["est_fix_valid"] == 0)),
         "yaw_wrap_crossings": int(np.sum(np.abs(np.diff(rec["ctl_measurement"][:, 4])) > math.pi)),
         "nonfinite_controller_inputs": int(np.sum(~np.isfinite(rec["ctl_setpoint"]).all(1)

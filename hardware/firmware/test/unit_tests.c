@@ -142,12 +142,15 @@ static void test_command_filter(void)
     ctl_params_t q = p;
     q.command_filter = 0;
     controller_init(&q, &raw, NULL);
+    p.pid.P[4] = q.pid.P[4] = 4.0f; /* yaw saturates: u = +-1, the a limit shortcut */
     ctl_in_t in = {{0.5f, -0.25f, 0.125f, 0.0f, 0.75f}, {0}};
     ctl_out_t out;
     float c[FW_AXES] = {0};
-    int exact = 1;
-    for (int k = 0; k < 20; k++) {
-        if (k == 10) in.setpoint[0] = -0.3f;
+    int exact = 1, unchanged = 0, saturated = 0, lagged = 0;
+    for (int k = 0; k < 400; k++) {
+        if (k == 200) { in.setpoint[0] = -0.3f; in.setpoint[4] = -0.75f; }
+        float before_step[FW_AXES];
+        memcpy(before_step, s.command, sizeof before_step);
         controller_step(&p, &s, &in, &out);
         controller_step(&q, &raw, &in, &out);
         for (int i = 0; i < FW_AXES; i++) {
@@ -155,11 +158,16 @@ static void test_command_filter(void)
             volatile float now = a * raw.command[i], before = b * c[i];
             c[i] = now + before;
             exact &= memcmp(&c[i], &s.command[i], sizeof c[i]) == 0;
+            unchanged += memcmp(&before_step[i], &s.command[i], sizeof c[i]) == 0; /* the memo's hits */
+            saturated += i == 4 && (raw.command[i] == 1.0f || raw.command[i] == -1.0f);
+            /* the first step moves a filtered axis a fraction a of the way: below u in magnitude */
+            if (k == 0 && i != 2) lagged += fabsf(s.command[i]) < fabsf(raw.command[i]);
         }
     }
     CHECK(exact);
+    CHECK(unchanged > 500 && saturated > 300);
     CHECK(s.command[2] == raw.command[2]); /* tau = 0 passes u through */
-    CHECK(s.command[0] != raw.command[0] && s.command[4] < raw.command[4]);
+    CHECK(lagged == 3); /* surge, sway and yaw: pitch's u is 0 */
     /* a NaN measurement holds the filtered command */
     float held = s.command[1];
     in.measurement[1] = NAN;
