@@ -1,6 +1,7 @@
 """What makes the pumps chatter while the vehicle holds, sensors on: one lever at a time.
 
-    python experiments/quiet_pumps.py [--seeds 4] [--first-seed 10] [--json]
+    python experiments/quiet_pumps.py [--seeds 4] [--first-seed 10] [--levers a,b,c,f] [--only LABELS]
+                                      [--commands] [--perfect] [--command-filter TAU] [--gains FILE] [--json]
 
 Both Table IV sets against the -0.05 m/s flow (experiments/scenarios/table4_robust.toml),
 sensors on, hard logic, the recommended gains unless ``--gains``.  For each variant: the
@@ -10,14 +11,22 @@ the last 20 s, % of full flow), each axis's PID output activity over the same wi
 axis in the 5 % band, and the members meeting every target.  Levers: (a) the derivative
 filter N and gain D per axis group; (b) the estimator (Kalman acceleration noise q, the
 attitude filter's gain); (c) the mixer (the square root of the thrust demand near zero),
-measured through the per-axis command activity it is fed.
+measured through the per-axis command activity it is fed; (f) the controller's command
+low-pass (``[controller] command_filter_s``) at a few time constants, on all axes and per axis.
+``--command-filter`` puts a low-pass on every variant that does not set its own
+(one time constant [s] or five comma-separated in AXES order).  ``--perfect`` adds
+each variant's perfect-sensing targets on the paper vehicle (2 % band): the Table X
+5 deg pitch and yaw steps (settle, overshoot) and both Table IV sets (every axis's
+settle time, wall contact); the lag of a low-pass costs phase there too.
 """
 
 import argparse
 import dataclasses
 import json
 import os
+import sys
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -25,23 +34,30 @@ from jaxauv import io
 from jaxauv.jets import AXES
 from jaxauv.pid import Gains
 from jaxauv.simulate import simulate_batch
-from jaxauv.tune import PUMP_WINDOW_S, make_batch, verify
+from jaxauv.tune import make_batch, pump_activity, verify
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-SCEN = os.path.join(HERE, "scenarios")
+sys.path.insert(0, HERE)
+from tune_targets import command_filter_arg, load  # noqa: E402  (one definition of the filter option)
 
 
 def table4_cases(spec, band_pct=5.0):
     return [(name, scen, targ.with_band(band_pct)) for name, scen, targ in spec.cases]
 
 
-def with_sensors(cases, *, kalman_q=None, attitude_gain=None, actuation=None):
-    """The cases with the estimator's parameters (or the actuation) replaced (None keeps it)."""
+def with_sensors(cases, *, kalman_q=None, attitude_gain=None, actuation=None, command_filter=None):
+    """The cases with the estimator's parameters, the actuation or the command low-pass replaced (None keeps it)."""
     out = []
     for name, scen, targ in cases:
         if actuation is not None:
             scen = dataclasses.replace(scen, actuation=actuation)
+        if command_filter is not None:
+            scen = dataclasses.replace(scen, command_filter=jnp.broadcast_to(
+                jnp.asarray(command_filter, scen.dt.dtype), (5,)))
         s = scen.sensors
+        if s is None:
+            out.append((name, scen, targ))
+            continue
         if kalman_q is not None:
             s = dataclasses.replace(s, kalman=dataclasses.replace(s.kalman, accel_noise_density=jnp.asarray(kalman_q)))
         if attitude_gain is not None:
@@ -61,12 +77,12 @@ def scaled(gains: Gains, **factors) -> Gains:
 
 
 def command_activity(gains, batch):
-    """(B, 5) RMS change of each axis's PID output per period over the last PUMP_WINDOW_S [% of full]."""
+    """(B, 5) RMS change of each axis's command per period over the pump window [% of full command].
+
+    The command is what the switching logic is fed: the PID output, after the low-pass where there is
+    one.  The same measure as the pumps' (full command is 1), so the two read side by side."""
     tr = simulate_batch(batch.vehicles, gains, batch.scenarios, keys=batch.keys, in_axes=(0, None, 0))
-    t, c = np.asarray(tr.t[0]), np.asarray(tr.command)
-    last = t[1:] >= t[-1] - PUMP_WINDOW_S + 1e-9
-    dc = np.diff(c, axis=1)[:, last]
-    return 100.0 * np.sqrt(np.mean(dc ** 2, axis=1))
+    return np.asarray(jax.vmap(lambda t, c: pump_activity(t, c, 1.0))(tr.t, tr.command))
 
 
 def mixer_offline(gains, batch):
@@ -81,18 +97,32 @@ def mixer_offline(gains, batch):
     tr = simulate_batch(batch.vehicles, gains, batch.scenarios, keys=batch.keys, in_axes=(0, None, 0))
     veh = jax.tree.map(lambda x: x[0], batch.vehicles)
     table, qmax = veh.switching_table, veh.pumps.max_flow
-    t = np.asarray(tr.t[0])
-    last = t[1:] >= t[-1] - PUMP_WINDOW_S + 1e-9
+    activity = jax.vmap(lambda t, q: pump_activity(t, q, qmax))  # (B, 7) per member
     out = {}
     for act in ("thrust", "flow"):
         flows = jax.vmap(jax.vmap(lambda c: mix(axis_flows_squared(table, c, qmax, actuation=act), qmax,
                                                 mixer="desaturate")))(tr.command)
-        dq = np.diff(np.asarray(flows) / float(qmax), axis=1)[:, last]
-        act_pct = 100.0 * np.sqrt(np.mean(dq ** 2, axis=1))  # (B, 7)
-        out[act] = round(float(np.max(np.median(act_pct, axis=0))), 2)
-    dq = np.diff(np.asarray(tr.flows) / float(qmax), axis=1)[:, last]
-    out["run"] = round(float(np.max(np.median(100.0 * np.sqrt(np.mean(dq ** 2, axis=1)), axis=0))), 2)
+        out[act] = round(float(np.max(np.median(np.asarray(activity(tr.t, flows)), axis=0))), 2)
+    out["run"] = round(float(np.max(np.median(np.asarray(activity(tr.t, tr.flows)), axis=0))), 2)
     return out
+
+
+def perfect_targets(gains, t10_cases, t4_cases, plants, command_filter=None):
+    """The perfect-sensing figures on the paper vehicle, 2 % band: Table X pitch and yaw steps, Table IV sets."""
+    row = {}
+    for key, cases in (("X", t10_cases), ("IV", t4_cases)):
+        cases = [(n, dataclasses.replace(s, sensors=None), t.with_band(2.0)) for n, s, t in cases]
+        rep = verify(gains, make_batch(with_sensors(cases, command_filter=command_filter), plants[:1], [0]))
+        row[f"perfect_{key}_meeting"] = [int(np.sum(rep.meets)), int(rep.meets.size)]
+        for i, (case, _, _) in enumerate(rep.labels):
+            for k, axis in enumerate(AXES):
+                if np.isfinite(rep.overshoot_pct[i, k]):
+                    ts = rep.settling_time_s[i, k]
+                    row[f"perfect {case} {axis}"] = [None if not np.isfinite(ts) else round(float(ts), 2),
+                                                     round(float(rep.overshoot_pct[i, k]), 2)]
+        if key == "IV":
+            row["perfect_IV_wall_contact"] = bool(np.any(rep.wall_contact))
+    return row
 
 
 def evaluate(gains, cases, plants, seeds, with_commands=False):
@@ -115,7 +145,7 @@ def evaluate(gains, cases, plants, seeds, with_commands=False):
 
 
 def variants(base):
-    """(lever, label, gains, sensor overrides)."""
+    """(lever, label, gains, overrides of the sensors, the actuation or the command low-pass)."""
     yield "base", "base", base, {}
     for axis in ("surge", "sway", "heave", "pitch", "yaw"):
         for f in (0.5, 0.25) + ((0.1,) if axis == "surge" else ()):
@@ -136,6 +166,12 @@ def variants(base):
         yield "b: kalman q", f"q = {q} m/s^2/sqrt(Hz)", base, {"kalman_q": q}
     for k in (0.05, 0.02):
         yield "b: attitude K", f"attitude gain {k}", base, {"attitude_gain": k}
+    for tau in (0.1, 0.2, 0.3, 0.5, 0.8):
+        yield "f: low-pass", f"tau {tau} s", base, {"command_filter": tau}
+    # per axis (surge, sway, heave, pitch, yaw): the slow lateral loops take more lag than pitch and yaw
+    for taus in ((0.5, 0.5, 0.5, 0.2, 0.2), (0.5, 0.3, 0.3, 0.2, 0.3), (1.0, 0.5, 0.5, 0.3, 0.3),
+                 (1.0, 0.3, 0.3, 0.1, 0.2), (0.5, 0.8, 0.8, 0.3, 0.5)):
+        yield "f: low-pass", "tau " + "/".join(f"{x:g}" for x in taus) + " s", base, {"command_filter": taus}
 
 
 def main():
@@ -144,20 +180,30 @@ def main():
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--first-seed", type=int, default=10)
     ap.add_argument("--only", default=None, help="comma-separated labels to run (default all)")
-    ap.add_argument("--commands", action="store_true", help="also the per-axis PID output activity (slower)")
+    ap.add_argument("--levers", default=None, help="comma-separated lever letters to run, e.g. f (default all)")
+    ap.add_argument("--commands", action="store_true", help="also the per-axis command activity (slower)")
+    ap.add_argument("--perfect", action="store_true", help="also the perfect-sensing targets of each variant")
+    ap.add_argument("--command-filter", type=command_filter_arg, default=None,
+                    help="command low-pass [s] on every variant that sets none, one or five (AXES order)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     gains = io.recommended_gains() if args.gains == "recommended" else io.load_gains(args.gains)
-    spec = io.load_tuning(os.path.join(SCEN, "table4_robust.toml"))
+    spec = load("table4_robust.toml", args.command_filter)
     cases = table4_cases(spec)
+    t10, t4 = load("table10.toml", args.command_filter), load("table4_perfect.toml", args.command_filter)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     only = None if args.only is None else set(args.only.split(","))
+    levers = None if args.levers is None else set(args.levers.split(","))
     rows = []
     for lever, label, g, sens in variants(gains):
         if only is not None and label not in only:
             continue
+        if levers is not None and lever != "base" and not levers & set(lever.split(":")[0].split("+")):
+            continue
         row = {"lever": lever, "variant": label,
                **evaluate(g, with_sensors(cases, **sens), spec.plants, seeds, with_commands=args.commands)}
+        if args.perfect:
+            row.update(perfect_targets(g, t10.cases, t4.cases, t10.plants, sens.get("command_filter")))
         rows.append(row)
         if not args.json:
             print(json.dumps(row), flush=True)

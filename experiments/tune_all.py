@@ -1,7 +1,7 @@
 """One Levenberg-Marquardt tune over every batch the issue's targets need at once.
 
     python experiments/tune_all.py [--axes sway,yaw] [--steps 12] [--start FILE] [--out FILE]
-                                   [--surge-n-factor 1] [--pump-weight 1] [--json]
+                                   [--surge-n-factor 1] [--pump-weight 1] [--command-filter TAU] [--json]
 
 The parts (:class:`jaxauv.tune.Batches`, each its own ``vmap``; sensors on and
 off cannot share one): the Table X commands with perfect sensing on every
@@ -14,13 +14,17 @@ same parts (the tuner's seeds) keeps the best gains seen; the figures to
 quote come from ``experiments/tune_targets.py`` on unseen seeds.
 ``--surge-n-factor`` scales the start's surge derivative filter N (surge has
 no step target: its derivative path only differentiates the speed reading's
-noise, which drives the surge pump).
+noise, which drives the surge pump).  ``--command-filter`` sets the
+controller's command low-pass (one time constant [s] or five in AXES order)
+on every scenario of every part, training and check alike: the gains are
+tuned for the controller they will run with.
 """
 
 import argparse
 import dataclasses
 import json
 import os
+import sys
 import time
 
 import jax.numpy as jnp
@@ -33,14 +37,15 @@ from jaxauv.pid import Gains
 from jaxauv.tune import Batches, GainMap, for_gradients, lm_tune, make_batch
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-SCEN = os.path.join(HERE, "scenarios")
+sys.path.insert(0, HERE)
+from tune_targets import command_filter_arg, load  # noqa: E402  (one definition of the filter option)
 
 
-def parts(pump_weight: float, weights=(1.0, 1.0, 1.0, 1.0), table4_horizon_s=None):
+def parts(pump_weight: float, weights=(1.0, 1.0, 1.0, 1.0), table4_horizon_s=None, command_filter=None):
     """(train Batches, verify Batches, names, control period, loss config) over the four parts."""
-    t10 = io.load_tuning(os.path.join(SCEN, "table10.toml"))
-    t4 = io.load_tuning(os.path.join(SCEN, "table4_perfect.toml"))
-    t4s = io.load_tuning(os.path.join(SCEN, "table4_robust.toml"))
+    t10 = load("table10.toml", command_filter)
+    t4 = load("table4_perfect.toml", command_filter)
+    t4s = load("table4_robust.toml", command_filter)
     if table4_horizon_s is not None:
         # the relaxed settle targets of the other sets (40 s) lie past the files' 30 s horizon
         ticks = int(round(table4_horizon_s / float(np.asarray(t4.scenario.control_period))))
@@ -77,6 +82,8 @@ def main():
     ap.add_argument("--weights", default="1,1,1,1", help="loss weight of each part, in the order above")
     ap.add_argument("--table4-horizon-s", type=float, help="training horizon of the Table IV parts (default the files')")
     ap.add_argument("--ftol", type=float, default=1e-3, help="LM stops when a step gains less than this fraction")
+    ap.add_argument("--command-filter", type=command_filter_arg, default=None,
+                    help="command low-pass time constant [s], one or five (AXES order); default: the files'")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     start = io.recommended_gains() if args.start == "recommended" else io.load_gains(args.start)
@@ -85,7 +92,7 @@ def main():
         n[AXES.index("surge")] *= args.surge_n_factor
         start = Gains(P=start.P, I=start.I, D=start.D, N=jnp.asarray(n, start.N.dtype))
     train, check, names, period, cfg = parts(args.pump_weight, [float(w) for w in args.weights.split(",")],
-                                             args.table4_horizon_s)
+                                             args.table4_horizon_s, args.command_filter)
     gmap = GainMap.for_axes(start, tuple(args.axes.split(",")), period)
     t0 = time.perf_counter()
 
@@ -102,7 +109,7 @@ def main():
                          "result_meeting": int(np.sum(rep.meets[sl])),
                          "result_worst_pump_pct": float(np.max(rep.pump_activity_pct[sl]))})
         i += b.size
-    doc = {"wall_s": wall, "iterations": len(res.history), "improved": res.improved, "parts": per_part,
+    doc = {"command_filter_s": args.command_filter, "wall_s": wall, "iterations": len(res.history), "improved": res.improved, "parts": per_part,
            "start_score": list(rep0.score()), "result_score": list(rep.score()), "gains": res.gains.to_dict(),
            "history": [{k: h[k] for k in ("step", "loss", "seconds")} for h in res.history]}
     if args.out:

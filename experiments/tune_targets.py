@@ -1,6 +1,7 @@
 """Every tuning target of the gradient-tuning issue, measured on the hard logic for one gains file.
 
-    python experiments/tune_targets.py [--gains FILE] [--json] [--seeds 10] [--first-seed 10]
+    python experiments/tune_targets.py [--gains FILE] [--command-filter TAU] [--json] [--seeds 10]
+                                       [--first-seed 10]
 
 Perfect sensing (2 % band, the paper's simulation condition): the Table X
 commands (5 deg pitch, 5 deg yaw, both) on the paper vehicle, the two Table IV
@@ -12,6 +13,8 @@ figure beside it): the same, median over ``--seeds`` noise seeds from
 activity over the last 20 s of the Table IV sets (target <= 3 % of full flow
 per pump).  Each figure is printed beside its target with met / missed, and
 the settle times beside the bang-bang minimum (jaxauv.evaluate.bang_bang_time).
+``--command-filter`` sets the controller's command low-pass (one time constant
+[s], or five comma-separated in AXES order) on every scenario the script loads.
 """
 
 import argparse
@@ -20,6 +23,7 @@ import json
 import math
 import os
 
+import jax.numpy as jnp
 import numpy as np
 
 from jaxauv import io
@@ -30,6 +34,32 @@ from jaxauv.tune import make_batch, verify
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCEN = os.path.join(HERE, "scenarios")
 PUMP_TARGET_PCT = 3.0
+
+
+def command_filter_arg(text: str):
+    """``--command-filter``: one time constant [s] for every axis, or five comma-separated in AXES order."""
+    try:
+        taus = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--command-filter: {text!r} is not one or five numbers [s]") from None
+    if len(taus) not in (1, 5) or not all(math.isfinite(x) and 0.0 <= x <= 60.0 for x in taus):
+        raise argparse.ArgumentTypeError(f"--command-filter: {text!r}: one or five time constants in 0-60 s")
+    return taus[0] if len(taus) == 1 else tuple(taus)
+
+
+def with_command_filter(spec, tau):
+    """The tuning spec with the command low-pass ``tau`` [s] (None: as the file says) on every scenario."""
+    if tau is None:
+        return spec
+
+    def put(scen):
+        return dataclasses.replace(scen, command_filter=jnp.broadcast_to(jnp.asarray(tau, scen.dt.dtype), (5,)))
+    return spec._replace(scenario=put(spec.scenario), cases=[(n, put(s), t) for n, s, t in spec.cases])
+
+
+def load(name, command_filter=None):
+    """A tuning file of experiments/scenarios with the command low-pass set (None: as the file says)."""
+    return with_command_filter(io.load_tuning(os.path.join(SCEN, name)), command_filter)
 
 
 def _cases(spec, sensors: bool, band_pct: float):
@@ -76,10 +106,10 @@ def _rows(rep, plant_filter=None):
     return out
 
 
-def measure(gains, seeds):
-    t10 = io.load_tuning(os.path.join(SCEN, "table10.toml"))
-    t4 = io.load_tuning(os.path.join(SCEN, "table4_perfect.toml"))
-    t4s = io.load_tuning(os.path.join(SCEN, "table4_robust.toml"))
+def measure(gains, seeds, command_filter=None):
+    t10 = load("table10.toml", command_filter)
+    t4 = load("table4_perfect.toml", command_filter)
+    t4s = load("table4_robust.toml", command_filter)
     relax = lambda spec: (lambda targ, p: targ if p == 0 else  # noqa: E731
                           targ.relaxed(spec.robust_settle_factor, spec.robust_overshoot_pct))
     doc = {}
@@ -108,6 +138,8 @@ def measure(gains, seeds):
                                "heave 0.1 m": bang_bang_time(veh, "heave", 0.1),
                                "pitch 10 deg": bang_bang_time(veh, "pitch", math.radians(10.0))}
     doc["seeds"] = list(seeds)
+    doc["command_filter_s"] = (None if t10.scenario.command_filter is None
+                               else [float(x) for x in np.asarray(t10.scenario.command_filter)])
     return doc
 
 
@@ -127,18 +159,21 @@ def _print(doc):
     print(f"\npump activity, Table IV sensors on, last 20 s, median over seeds per pump: "
           f"{', '.join(f'{x:.1f}' for x in p['per_pump_median'])} % (target <= {p['target']:g}): "
           f"{'met' if p['met'] else 'MISSED'}")
+    print(f"command low-pass: {doc['command_filter_s'] or 'none'} s")
     print("bang-bang minimum times: " + ", ".join(f"{k} {v:.2f} s" for k, v in doc["bang_bang_time_s"].items()))
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--gains", default="recommended", help="gains JSON or 'recommended'")
+    ap.add_argument("--command-filter", type=command_filter_arg, default=None,
+                    help="command low-pass time constant [s], one or five (AXES order); default: the files'")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--first-seed", type=int, default=10)
     args = ap.parse_args()
     gains = io.recommended_gains() if args.gains == "recommended" else io.load_gains(args.gains)
-    doc = measure(gains, range(args.first_seed, args.first_seed + args.seeds))
+    doc = measure(gains, range(args.first_seed, args.first_seed + args.seeds), args.command_filter)
     if args.json:
         print(json.dumps(doc, allow_nan=False))
     else:

@@ -490,3 +490,35 @@ def test_verify_over_batches_is_the_parts_reports_one_after_the_other():
     assert both.labels == r1.labels + r2.labels
     np.testing.assert_array_equal(both.targets.settling_time_s[:, 3], np.float32([7.9, 0.5, 0.5, 7.9]))
     assert both.score() == (2, -(r1.excess() + r2.excess()))
+
+
+def test_targets_scripts_put_the_command_filter_on_every_scenario():
+    """experiments/tune_targets.py's ``--command-filter`` (shared by tune_all.py and quiet_pumps.py):
+    one or five time constants, refused outside 0-60 s or malformed, and set on every case's scenario
+    and the file's own, in the scenario's dtype; None leaves the file as it is."""
+    import argparse
+    import importlib.util
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    spec_ = importlib.util.spec_from_file_location("tune_targets", root / "experiments" / "tune_targets.py")
+    tt = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(tt)
+    assert tt.command_filter_arg("0.3") == 0.3
+    assert tt.command_filter_arg("1,0.5,0.5,0.3,0.3") == (1.0, 0.5, 0.5, 0.3, 0.3)
+    for bad in ("-0.1", "61", "nan", "0.3,0.3", "fast"):
+        with pytest.raises(argparse.ArgumentTypeError, match="--command-filter"):
+            tt.command_filter_arg(bad)
+    plain = tt.load("table4_robust.toml")
+    assert plain.scenario.command_filter is None and all(s.command_filter is None for _, s, _ in plain.cases)
+    taus = (1.0, 0.5, 0.5, 0.3, 0.2)
+    spec = tt.load("table4_robust.toml", taus)
+    assert len(spec.cases) == len(plain.cases) == 2
+    for scen in [spec.scenario, *(s for _, s, _ in spec.cases)]:
+        assert scen.command_filter.dtype == scen.dt.dtype
+        np.testing.assert_array_equal(np.asarray(scen.command_filter), np.asarray(taus, np.float32))
+    # nothing else moved: the setpoints and the sensors are the file's
+    np.testing.assert_array_equal(np.asarray(spec.cases[0][1].setpoint), np.asarray(plain.cases[0][1].setpoint))
+    assert spec.cases[1][1].sensors is not None and spec.cases[1][1].logic == plain.cases[1][1].logic
+    one = tt.load("table10.toml", 0.25)
+    assert np.all(np.asarray(one.cases[0][1].command_filter) == np.float32(0.25))
