@@ -144,6 +144,70 @@ def evaluate(gains, cases, plants, seeds, with_commands=False):
     return row
 
 
+#: what the search moves: multiplicative factors on these gains, and the low-pass per axis group
+SEARCH_GAINS = tuple(f"{g}_{a}" for a in ("yaw", "heave", "sway", "pitch") for g in "PIDN" if (g, a) != ("I", "heave"))
+SEARCH_TAUS = {"tau_lateral": ("sway", "heave"), "tau_pitch": ("pitch",), "tau_yaw": ("yaw",)}
+
+
+def search_score(gains, taus, cases, t10, t4, plants, seeds, pump_target=3.0):
+    """(score, figures) of one gain set and low-pass on the hard logic; score 0 is every target met.
+
+    The sum of ``HardReport.excess`` over the perfect-sensing Table X and Table IV runs on the paper
+    vehicle (2 % band), the sensors-on Table IV runs (5 % band, divided by the seed count) and each
+    pump's relative excess over ``pump_target`` (median over the members)."""
+    sens = with_sensors(cases, command_filter=taus)
+    rep = verify(gains, make_batch(sens, plants[:1], seeds))
+    pump = np.median(rep.pump_activity_pct, axis=0)
+    parts = {"IV sensors": rep.excess() / len(seeds),
+             "pumps": float(np.sum(np.maximum(pump - pump_target, 0.0) / pump_target))}
+    for name, spec in (("X perfect", t10), ("IV perfect", t4)):
+        perf = [(n, dataclasses.replace(sc, sensors=None), t.with_band(2.0)) for n, sc, t in spec.cases]
+        parts[name] = verify(gains, make_batch(with_sensors(perf, command_filter=taus), plants[:1], [0])).excess()
+    return sum(parts.values()), {"pump_pct": [round(float(x), 2) for x in pump],
+                                 **{k: round(v, 3) for k, v in parts.items()}}
+
+
+def search(base, tau0, cases, t10, t4, plants, seeds, sweeps=3, factor=1.5, progress=print):
+    """Coordinate search on the hard logic over SEARCH_GAINS and SEARCH_TAUS (factor up and down per
+    coordinate, kept where the score drops; the factor shrinks to its square root after a sweep
+    that moved nothing).  Returns (gains, taus (5,), score, history)."""
+    ts = 0.1  # the control period of every scenario here; N Ts stays <= 1.8 (the derivative filter's range)
+    x = {k: 1.0 for k in SEARCH_GAINS}
+    tau = {k: float(tau0[AXES.index(v[0])]) for k, v in SEARCH_TAUS.items()}
+
+    def build(x, tau):
+        g = scaled(base, **x)
+        n = np.minimum(np.asarray(g.N), 1.8 / ts)
+        g = Gains(P=g.P, I=g.I, D=g.D, N=jnp.asarray(n, g.N.dtype))
+        t = list(tau0)
+        for k, axes in SEARCH_TAUS.items():
+            for a in axes:
+                t[AXES.index(a)] = tau[k]
+        return g, tuple(float(v) for v in t)
+
+    best, parts = search_score(*build(x, tau), cases, t10, t4, plants, seeds)
+    history = [{"score": best, **parts, "x": dict(x), "tau": dict(tau)}]
+    evaluations = 1
+    progress(json.dumps(history[-1]))
+    for _ in range(sweeps):
+        moved = False
+        for key in (*SEARCH_GAINS, *SEARCH_TAUS):
+            for f in (factor, 1.0 / factor):
+                xt, tt = dict(x), dict(tau)
+                (xt if key in xt else tt)[key] *= f
+                sc, parts = search_score(*build(xt, tt), cases, t10, t4, plants, seeds)
+                evaluations += 1
+                if sc < best - 1e-6:
+                    best, x, tau, moved = sc, xt, tt, True
+                    history.append({"score": best, **parts, "x": dict(x), "tau": dict(tau), "evaluation": evaluations})
+                    progress(json.dumps(history[-1]))
+                    break
+        if not moved:
+            factor = factor ** 0.5
+    g, t = build(x, tau)
+    return g, t, best, history
+
+
 def variants(base):
     """(lever, label, gains, overrides of the sensors, the actuation or the command low-pass)."""
     yield "base", "base", base, {}
@@ -169,7 +233,7 @@ def variants(base):
     for tau in (0.1, 0.2, 0.3, 0.5, 0.8):
         yield "f: low-pass", f"tau {tau} s", base, {"command_filter": tau}
     # per axis (surge, sway, heave, pitch, yaw): the slow lateral loops take more lag than pitch and yaw
-    for taus in ((0.5, 0.5, 0.5, 0.2, 0.2), (0.5, 0.3, 0.3, 0.2, 0.3), (1.0, 0.5, 0.5, 0.3, 0.3),
+    for taus in ((1.0, 0.1, 0.1, 0.1, 0.1), (0.5, 0.5, 0.5, 0.2, 0.2), (0.5, 0.3, 0.3, 0.2, 0.3), (1.0, 0.5, 0.5, 0.3, 0.3),
                  (1.0, 0.3, 0.3, 0.1, 0.2), (0.5, 0.8, 0.8, 0.3, 0.5)):
         yield "f: low-pass", "tau " + "/".join(f"{x:g}" for x in taus) + " s", base, {"command_filter": taus}
 
@@ -185,6 +249,10 @@ def main():
     ap.add_argument("--perfect", action="store_true", help="also the perfect-sensing targets of each variant")
     ap.add_argument("--command-filter", type=command_filter_arg, default=None,
                     help="command low-pass [s] on every variant that sets none, one or five (AXES order)")
+    ap.add_argument("--search", type=int, default=0, metavar="SWEEPS",
+                    help="instead of the lever table: a coordinate search on the hard logic from --gains and "
+                         "--command-filter over SEARCH_GAINS and SEARCH_TAUS, SWEEPS sweeps")
+    ap.add_argument("--out", help="with --search: write the gains found here")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     gains = io.recommended_gains() if args.gains == "recommended" else io.load_gains(args.gains)
@@ -192,6 +260,14 @@ def main():
     cases = table4_cases(spec)
     t10, t4 = load("table10.toml", args.command_filter), load("table4_perfect.toml", args.command_filter)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
+    if args.search:
+        cf = args.command_filter if args.command_filter is not None else 0.0
+        tau0 = tuple(cf) if isinstance(cf, tuple) else (cf,) * 5
+        g, taus, score, history = search(gains, tau0, cases, t10, t4, spec.plants, seeds, sweeps=args.search)
+        if args.out:
+            io.save_gains(g, args.out)
+        print(json.dumps({"score": score, "command_filter_s": taus, "gains": g.to_dict(), "improvements": history}))
+        return
     only = None if args.only is None else set(args.only.split(","))
     levers = None if args.levers is None else set(args.levers.split(","))
     rows = []
