@@ -2,6 +2,7 @@
 
     python experiments/quiet_pumps.py [--seeds 4] [--first-seed 10] [--levers a,b,c,f] [--only LABELS]
                                       [--commands] [--perfect] [--command-filter TAU] [--gains FILE] [--json]
+    python experiments/quiet_pumps.py --search SWEEPS [--settle-weight 1] --gains G --command-filter TAU --out G2
 
 Both Table IV sets against the -0.05 m/s flow (experiments/scenarios/table4_robust.toml),
 sensors on, hard logic, the recommended gains unless ``--gains``.  For each variant: the
@@ -17,7 +18,10 @@ low-pass (``[controller] command_filter_s``) at a few time constants, on all axe
 (one time constant [s] or five comma-separated in AXES order).  ``--perfect`` adds
 each variant's perfect-sensing targets on the paper vehicle (2 % band): the Table X
 5 deg pitch and yaw steps (settle, overshoot) and both Table IV sets (every axis's
-settle time, wall contact); the lag of a low-pass costs phase there too.
+settle time, wall contact); the lag of a low-pass costs phase there too.  ``--search``
+replaces the table by a coordinate search on the hard logic (``search``, ``search_score``) over
+the P, I, D, N of the stepped axes and the low-pass per axis group, from ``--gains`` and
+``--command-filter``, against the perfect-sensing and sensors-on targets and the pumps' 3 %.
 """
 
 import argparse
@@ -149,12 +153,13 @@ SEARCH_GAINS = tuple(f"{g}_{a}" for a in ("yaw", "heave", "sway", "pitch") for g
 SEARCH_TAUS = {"tau_lateral": ("sway", "heave"), "tau_pitch": ("pitch",), "tau_yaw": ("yaw",)}
 
 
-def search_score(gains, taus, cases, t10, t4, plants, seeds, pump_target=3.0):
+def search_score(gains, taus, cases, t10, t4, plants, seeds, pump_target=3.0, settle_weight=1.0):
     """(score, figures) of one gain set and low-pass on the hard logic; score 0 is every target met.
 
     The sum of ``HardReport.excess`` over the perfect-sensing Table X and Table IV runs on the paper
     vehicle (2 % band), the sensors-on Table IV runs (5 % band, divided by the seed count) and each
-    pump's relative excess over ``pump_target`` (median over the members)."""
+    pump's relative excess over ``pump_target`` (median over the members); the settle parts are
+    weighted by ``settle_weight`` (large: keep the settle targets, then quieten the pumps)."""
     sens = with_sensors(cases, command_filter=taus)
     rep = verify(gains, make_batch(sens, plants[:1], seeds))
     pump = np.median(rep.pump_activity_pct, axis=0)
@@ -163,14 +168,16 @@ def search_score(gains, taus, cases, t10, t4, plants, seeds, pump_target=3.0):
     for name, spec in (("X perfect", t10), ("IV perfect", t4)):
         perf = [(n, dataclasses.replace(sc, sensors=None), t.with_band(2.0)) for n, sc, t in spec.cases]
         parts[name] = verify(gains, make_batch(with_sensors(perf, command_filter=taus), plants[:1], [0])).excess()
-    return sum(parts.values()), {"pump_pct": [round(float(x), 2) for x in pump],
+    total = parts["pumps"] + settle_weight * sum(v for k, v in parts.items() if k != "pumps")
+    return total, {"pump_pct": [round(float(x), 2) for x in pump],
                                  **{k: round(v, 3) for k, v in parts.items()}}
 
 
-def search(base, tau0, cases, t10, t4, plants, seeds, sweeps=3, factor=1.5, progress=print):
-    """Coordinate search on the hard logic over SEARCH_GAINS and SEARCH_TAUS (factor up and down per
-    coordinate, kept where the score drops; the factor shrinks to its square root after a sweep
-    that moved nothing).  Returns (gains, taus (5,), score, history)."""
+def search(base, tau0, score, sweeps=3, factor=1.5, progress=print):
+    """Coordinate search over SEARCH_GAINS and SEARCH_TAUS: each coordinate times ``factor`` and
+    divided by it, the first that lowers ``score(gains, taus) -> (value, figures)`` kept; the factor
+    shrinks to its square root after a sweep that moved nothing.  N is held to N Ts <= 1.8.
+    Returns (gains, taus (5,), value, history of the improvements)."""
     ts = 0.1  # the control period of every scenario here; N Ts stays <= 1.8 (the derivative filter's range)
     x = {k: 1.0 for k in SEARCH_GAINS}
     tau = {k: float(tau0[AXES.index(v[0])]) for k, v in SEARCH_TAUS.items()}
@@ -185,7 +192,7 @@ def search(base, tau0, cases, t10, t4, plants, seeds, sweeps=3, factor=1.5, prog
                 t[AXES.index(a)] = tau[k]
         return g, tuple(float(v) for v in t)
 
-    best, parts = search_score(*build(x, tau), cases, t10, t4, plants, seeds)
+    best, parts = score(*build(x, tau))
     history = [{"score": best, **parts, "x": dict(x), "tau": dict(tau)}]
     evaluations = 1
     progress(json.dumps(history[-1]))
@@ -195,7 +202,7 @@ def search(base, tau0, cases, t10, t4, plants, seeds, sweeps=3, factor=1.5, prog
             for f in (factor, 1.0 / factor):
                 xt, tt = dict(x), dict(tau)
                 (xt if key in xt else tt)[key] *= f
-                sc, parts = search_score(*build(xt, tt), cases, t10, t4, plants, seeds)
+                sc, parts = score(*build(xt, tt))
                 evaluations += 1
                 if sc < best - 1e-6:
                     best, x, tau, moved = sc, xt, tt, True
@@ -253,6 +260,8 @@ def main():
                     help="instead of the lever table: a coordinate search on the hard logic from --gains and "
                          "--command-filter over SEARCH_GAINS and SEARCH_TAUS, SWEEPS sweeps")
     ap.add_argument("--out", help="with --search: write the gains found here")
+    ap.add_argument("--settle-weight", type=float, default=1.0,
+                    help="with --search: weight of the settle excess against the pumps' (100: keep the targets)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     gains = io.recommended_gains() if args.gains == "recommended" else io.load_gains(args.gains)
@@ -263,10 +272,12 @@ def main():
     if args.search:
         cf = args.command_filter if args.command_filter is not None else 0.0
         tau0 = tuple(cf) if isinstance(cf, tuple) else (cf,) * 5
-        g, taus, score, history = search(gains, tau0, cases, t10, t4, spec.plants, seeds, sweeps=args.search)
+        def score(g, taus):
+            return search_score(g, taus, cases, t10, t4, spec.plants, seeds, settle_weight=args.settle_weight)
+        g, taus, value, history = search(gains, tau0, score, sweeps=args.search)
         if args.out:
             io.save_gains(g, args.out)
-        print(json.dumps({"score": score, "command_filter_s": taus, "gains": g.to_dict(), "improvements": history}))
+        print(json.dumps({"score": value, "command_filter_s": taus, "gains": g.to_dict(), "improvements": history}))
         return
     only = None if args.only is None else set(args.only.split(","))
     levers = None if args.levers is None else set(args.levers.split(","))

@@ -522,3 +522,29 @@ def test_targets_scripts_put_the_command_filter_on_every_scenario():
     assert spec.cases[1][1].sensors is not None and spec.cases[1][1].logic == plain.cases[1][1].logic
     one = tt.load("table10.toml", 0.25)
     assert np.all(np.asarray(one.cases[0][1].command_filter) == np.float32(0.25))
+
+
+def test_quiet_pumps_search_finds_a_known_minimum_and_holds_n_ts():
+    """experiments/quiet_pumps.py's coordinate search on an analytic score (no rollouts): yaw P
+    halved and the yaw low-pass at 0.3 s are found from the start (1, 0.2) to a few %, the
+    coordinates the score ignores stay put, and a score that rewards a larger pitch N stops at
+    N Ts = 1.8."""
+    import importlib.util
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    spec_ = importlib.util.spec_from_file_location("quiet_pumps", root / "experiments" / "quiet_pumps.py")
+    qp = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(qp)
+    base = io.recommended_gains()
+    p0, n0 = float(base.P[4]), float(base.N[3])
+
+    def score(g, taus):
+        v = (math.log(float(g.P[4]) / (0.5 * p0))) ** 2 + (math.log(taus[4] / 0.3)) ** 2 - 1e-3 * float(g.N[3])
+        return v, {}
+    g, taus, value, history = qp.search(base, (1.0, 0.2, 0.2, 0.2, 0.2), score, sweeps=14, progress=lambda _: None)
+    assert abs(float(g.P[4]) / (0.5 * p0) - 1) < 0.05 and abs(taus[4] / 0.3 - 1) < 0.05
+    assert float(g.N[3]) == pytest.approx(18.0, rel=1e-6) and n0 < 18.0  # N Ts = 1.8 at Ts = 0.1 s
+    assert taus[0] == 1.0 and taus[1] == taus[2] == 0.2  # surge is not searched; lateral untouched
+    np.testing.assert_allclose(np.asarray(g.D), np.asarray(base.D), rtol=1e-6)
+    assert value < history[0]["score"]
