@@ -169,22 +169,21 @@ def search_score(gains, taus, cases, t10, t4, plants, seeds, pump_target=3.0, se
         perf = [(n, dataclasses.replace(sc, sensors=None), t.with_band(2.0)) for n, sc, t in spec.cases]
         parts[name] = verify(gains, make_batch(with_sensors(perf, command_filter=taus), plants[:1], [0])).excess()
     total = parts["pumps"] + settle_weight * sum(v for k, v in parts.items() if k != "pumps")
-    return total, {"pump_pct": [round(float(x), 2) for x in pump],
-                                 **{k: round(v, 3) for k, v in parts.items()}}
+    return total, {"pump_pct": [round(float(x), 2) for x in pump], **{k: round(v, 3) for k, v in parts.items()}}
 
 
-def search(base, tau0, score, sweeps=3, factor=1.5, progress=print):
+def search(base, tau0, score, sweeps=3, factor=1.5, period=0.1, progress=print):
     """Coordinate search over SEARCH_GAINS and SEARCH_TAUS: each coordinate times ``factor`` and
     divided by it, the first that lowers ``score(gains, taus) -> (value, figures)`` kept; the factor
-    shrinks to its square root after a sweep that moved nothing.  N is held to N Ts <= 1.8.
+    shrinks to its square root after a sweep that moved nothing.  N is held to N Ts <= 1.8
+    (``period`` Ts [s]: the derivative filter's range, with margin).
     Returns (gains, taus (5,), value, history of the improvements)."""
-    ts = 0.1  # the control period of every scenario here; N Ts stays <= 1.8 (the derivative filter's range)
     x = {k: 1.0 for k in SEARCH_GAINS}
     tau = {k: float(tau0[AXES.index(v[0])]) for k, v in SEARCH_TAUS.items()}
 
     def build(x, tau):
         g = scaled(base, **x)
-        n = np.minimum(np.asarray(g.N), 1.8 / ts)
+        n = np.minimum(np.asarray(g.N), 1.8 / period)
         g = Gains(P=g.P, I=g.I, D=g.D, N=jnp.asarray(n, g.N.dtype))
         t = list(tau0)
         for k, axes in SEARCH_TAUS.items():
@@ -240,8 +239,8 @@ def variants(base):
     for tau in (0.1, 0.2, 0.3, 0.5, 0.8):
         yield "f: low-pass", f"tau {tau} s", base, {"command_filter": tau}
     # per axis (surge, sway, heave, pitch, yaw): the slow lateral loops take more lag than pitch and yaw
-    for taus in ((1.0, 0.1, 0.1, 0.1, 0.1), (0.5, 0.5, 0.5, 0.2, 0.2), (0.5, 0.3, 0.3, 0.2, 0.3), (1.0, 0.5, 0.5, 0.3, 0.3),
-                 (1.0, 0.3, 0.3, 0.1, 0.2), (0.5, 0.8, 0.8, 0.3, 0.5)):
+    for taus in ((1.0, 0.1, 0.1, 0.1, 0.1), (0.5, 0.5, 0.5, 0.2, 0.2), (0.5, 0.3, 0.3, 0.2, 0.3),
+                 (1.0, 0.5, 0.5, 0.3, 0.3), (1.0, 0.3, 0.3, 0.1, 0.2), (0.5, 0.8, 0.8, 0.3, 0.5)):
         yield "f: low-pass", "tau " + "/".join(f"{x:g}" for x in taus) + " s", base, {"command_filter": taus}
 
 
@@ -274,7 +273,8 @@ def main():
         tau0 = tuple(cf) if isinstance(cf, tuple) else (cf,) * 5
         def score(g, taus):
             return search_score(g, taus, cases, t10, t4, spec.plants, seeds, settle_weight=args.settle_weight)
-        g, taus, value, history = search(gains, tau0, score, sweeps=args.search)
+        g, taus, value, history = search(gains, tau0, score, sweeps=args.search,
+                                         period=float(np.asarray(spec.scenario.control_period)))
         if args.out:
             io.save_gains(g, args.out)
         print(json.dumps({"score": value, "command_filter_s": taus, "gains": g.to_dict(), "improvements": history}))

@@ -109,7 +109,8 @@ def main():
                          "result_meeting": int(np.sum(rep.meets[sl])),
                          "result_worst_pump_pct": float(np.max(rep.pump_activity_pct[sl]))})
         i += b.size
-    doc = {"command_filter_s": args.command_filter, "wall_s": wall, "iterations": len(res.history), "improved": res.improved, "parts": per_part,
+    doc = {"command_filter_s": args.command_filter, "wall_s": wall, "iterations": len(res.history),
+           "improved": res.improved, "parts": per_part,
            "start_score": list(rep0.score()), "result_score": list(rep.score()), "gains": res.gains.to_dict(),
            "history": [{k: h[k] for k in ("step", "loss", "seconds")} for h in res.history]}
     if args.out:

@@ -1,7 +1,7 @@
 """Every tuning target of the gradient-tuning issue, measured on the hard logic for one gains file.
 
-    python experiments/tune_targets.py [--gains FILE] [--command-filter TAU] [--json] [--seeds 10]
-                                       [--first-seed 10]
+    python experiments/tune_targets.py [--gains FILE] [--command-filter TAU] [--before] [--json]
+                                       [--seeds 10] [--first-seed 10]
 
 Perfect sensing (2 % band, the paper's simulation condition): the Table X
 commands (5 deg pitch, 5 deg yaw, both) on the paper vehicle, the two Table IV
@@ -14,7 +14,8 @@ activity over the last 20 s of the Table IV sets (target <= 3 % of full flow
 per pump).  Each figure is printed beside its target with met / missed, and
 the settle times beside the bang-bang minimum (jaxauv.evaluate.bang_bang_time).
 ``--command-filter`` sets the controller's command low-pass (one time constant
-[s], or five comma-separated in AXES order) on every scenario the script loads.
+[s], or five comma-separated in AXES order) on every scenario the script loads;
+``--before`` measures the recommended gains without it as well, side by side.
 """
 
 import argparse
@@ -41,9 +42,9 @@ def command_filter_arg(text: str):
     try:
         taus = [float(x) for x in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--command-filter: {text!r} is not one or five numbers [s]") from None
+        raise argparse.ArgumentTypeError(f"{text!r} is not one or five time constants [s]") from None
     if len(taus) not in (1, 5) or not all(math.isfinite(x) and 0.0 <= x <= 60.0 for x in taus):
-        raise argparse.ArgumentTypeError(f"--command-filter: {text!r}: one or five time constants in 0-60 s")
+        raise argparse.ArgumentTypeError(f"{text!r}: one or five time constants [s], each in 0-60 s")
     return taus[0] if len(taus) == 1 else tuple(taus)
 
 
@@ -80,7 +81,7 @@ def _rows(rep, plant_filter=None):
         for k, axis in enumerate(AXES):
             if not np.isfinite(rep.overshoot_pct[i, k]):
                 continue
-            g = groups.setdefault((case, plant, axis), {"os": [], "ts": [], "meets": [], "pump": [],
+            g = groups.setdefault((case, plant, axis), {"os": [], "ts": [], "meets": [], "pump": [], "pumps": [],
                                                         "os_t": float(t.overshoot_pct[i, k]),
                                                         "ts_t": float(t.settling_time_s[i, k]),
                                                         "band": float(rep.settling_band_pct[i, k])})
@@ -89,6 +90,7 @@ def _rows(rep, plant_filter=None):
             g["ts"].append(float(ts) if np.isfinite(ts) else math.inf)
             g["meets"].append(bool(rep.meets[i]))
             g["pump"].append(float(np.max(rep.pump_activity_pct[i])))
+            g["pumps"].append(np.asarray(rep.pump_activity_pct[i], np.float64))
     out = []
     for (case, plant, axis), g in groups.items():
         fin = lambda x: None if not math.isfinite(x) else x  # noqa: E731
@@ -102,6 +104,7 @@ def _rows(rep, plant_filter=None):
                     "settling_target_s": fin(g["ts_t"]), "settling_band_pct": g["band"],
                     "members_meeting": int(np.sum(g["meets"])),
                     "max_pump_activity_pct_median": float(np.median(g["pump"])),
+                    "pump_activity_pct_median": np.median(np.stack(g["pumps"]), axis=0).tolist(),
                     "met": bool(ok_os and ok_ts)})
     return out
 
@@ -139,7 +142,7 @@ def measure(gains, seeds, command_filter=None):
                                "pitch 10 deg": bang_bang_time(veh, "pitch", math.radians(10.0))}
     doc["seeds"] = list(seeds)
     doc["command_filter_s"] = (None if t10.scenario.command_filter is None
-                               else [float(x) for x in np.asarray(t10.scenario.command_filter)])
+                               else [round(float(x), 6) for x in np.asarray(t10.scenario.command_filter)])
     return doc
 
 
@@ -168,15 +171,24 @@ def main():
     ap.add_argument("--gains", default="recommended", help="gains JSON or 'recommended'")
     ap.add_argument("--command-filter", type=command_filter_arg, default=None,
                     help="command low-pass time constant [s], one or five (AXES order); default: the files'")
+    ap.add_argument("--before", action="store_true",
+                    help="also measure the recommended gains with the files' controller (no --command-filter): "
+                         "the JSON is then {before, after}")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--first-seed", type=int, default=10)
     args = ap.parse_args()
     gains = io.recommended_gains() if args.gains == "recommended" else io.load_gains(args.gains)
-    doc = measure(gains, range(args.first_seed, args.first_seed + args.seeds), args.command_filter)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    doc = measure(gains, seeds, args.command_filter)
+    before = measure(io.recommended_gains(), seeds) if args.before else None
     if args.json:
-        print(json.dumps(doc, allow_nan=False))
+        print(json.dumps(doc if before is None else {"before": before, "after": doc}, allow_nan=False))
     else:
+        if before is not None:
+            print("BEFORE (the recommended gains, the files' controller)")
+            _print(before)
+            print("\nAFTER")
         _print(doc)
 
 

@@ -507,7 +507,7 @@ def test_targets_scripts_put_the_command_filter_on_every_scenario():
     assert tt.command_filter_arg("0.3") == 0.3
     assert tt.command_filter_arg("1,0.5,0.5,0.3,0.3") == (1.0, 0.5, 0.5, 0.3, 0.3)
     for bad in ("-0.1", "61", "nan", "0.3,0.3", "fast"):
-        with pytest.raises(argparse.ArgumentTypeError, match="--command-filter"):
+        with pytest.raises(argparse.ArgumentTypeError, match="one or five time constants"):
             tt.command_filter_arg(bad)
     plain = tt.load("table4_robust.toml")
     assert plain.scenario.command_filter is None and all(s.command_filter is None for _, s, _ in plain.cases)
