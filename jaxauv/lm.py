@@ -151,14 +151,22 @@ def levenberg_marquardt(residual_and_jacobian, residual, x0, *, max_iterations: 
     stopped = "iterations"
     if callback is not None and callback(0, x, cost):
         return LMResult(x, cost, iterations, evaluations, history, "callback", 0)
+
+    def refresh():
+        # the true residual and Jacobian at x in place of the updated ones; False when not finite
+        nonlocal r, J, cost, iterations, stale
+        r, J = exact(x)
+        iterations, stale, cost = iterations + 1, 0, float(r @ r)
+        if history:  # the entry that led here paid for this Jacobian
+            history[-1]["seconds"] = time.perf_counter() - t0
+        return bool(np.all(np.isfinite(r)) and np.all(np.isfinite(J)))
+
     while True:
         g = J.T @ r
         scale = np.sqrt(np.maximum(np.sum(J * J, axis=0), 1e-300))
         if float(np.max(np.abs(g) / scale)) <= options.gtol * max(np.sqrt(cost), 1e-300):
             if stale:  # judged on an updated Jacobian: look again with the true one
-                r, J = exact(x)
-                iterations, stale, cost = iterations + 1, 0, float(r @ r)
-                if not np.all(np.isfinite(J)):
+                if not refresh():
                     stopped = "damping"
                     break
                 continue
@@ -179,10 +187,7 @@ def levenberg_marquardt(residual_and_jacobian, residual, x0, *, max_iterations: 
         if not accepted:
             if stale:
                 # the updated model misled: recompute it here, keep the damping (the step length was not at fault)
-                r, J = exact(x)
-                iterations, stale, cost = iterations + 1, 0, float(r @ r)
-                history[-1]["seconds"] = time.perf_counter() - t0
-                if not np.all(np.isfinite(J)):
+                if not refresh():
                     stopped = "damping"
                     break
                 continue
@@ -215,11 +220,7 @@ def levenberg_marquardt(residual_and_jacobian, residual, x0, *, max_iterations: 
             J = J + np.outer(r_new - model, step) / float(step @ step)
             r, cost, stale, updates = r_new, cost_new, stale + 1, updates + 1
             continue
-        r, J = exact(x)
-        iterations, stale = iterations + 1, 0
-        cost = float(r @ r)
-        history[-1]["seconds"] = time.perf_counter() - t0
-        if not np.all(np.isfinite(J)):
+        if not refresh():
             stopped = "damping"  # a finite residual with a non-finite Jacobian: stop at this point
             break
     return LMResult(x, cost, iterations, evaluations, history, stopped, steps, updates)

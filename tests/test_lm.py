@@ -134,3 +134,47 @@ def test_ratio_damping_follows_nielsens_rule():
         assert b["damping"] == pytest.approx(max(a["damping"] * max(1 / 3, 1 - (2 * rho - 1) ** 3), 1e-12))
     # the rule is not the fixed shrink: some accepted step was predicted poorly enough to keep or raise lam
     assert any(b["damping"] > a["damping"] / 3 * 1.01 for a, b in pairs)
+
+
+def _linear(seed=5):
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(30, 4)) * np.array([1.0, 30.0, 0.1, 3.0])
+    return A, rng.normal(size=30)
+
+
+def test_gtol_on_an_updated_jacobian_refreshes_and_times_the_refresh(monkeypatch):
+    # a fake clock: a Jacobian costs 1 s, a trial 0.01 s; the last entry must carry the refresh's time
+    clock, jac_done = {"t": 100.0}, []
+    monkeypatch.setattr("jaxauv.lm.time.perf_counter", lambda: clock["t"])
+    A, b = _linear()
+
+    def rj(x):
+        clock["t"] += 1.0
+        jac_done.append(clock["t"])
+        return A @ x - b, A
+
+    def r(x):
+        clock["t"] += 0.01
+        return A @ x - b
+    res = levenberg_marquardt(rj, r, np.zeros(4), max_iterations=100,
+                              options=LMOptions(max_step=1e3, ftol=0.0, gtol=1e-6, max_broyden=1000))
+    # the small gradient was first seen on the updated Jacobian, re-judged on the true one (the second)
+    assert res.stopped == "gtol" and res.iterations == 2 == len(jac_done) and res.history[-1]["broyden"]
+    assert res.history[-1]["seconds"] == pytest.approx(jac_done[-1] - 100.0)
+    np.testing.assert_allclose(res.x, np.linalg.lstsq(A, b, rcond=None)[0], rtol=1e-5)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_non_finite_refreshed_jacobian_stops_at_the_last_finite_point(bad):
+    A, b = _linear()
+    calls = {"n": 0}
+
+    def rj(x):
+        calls["n"] += 1
+        return A @ x - b, A if calls["n"] == 1 else np.full_like(A, bad)
+    # max_broyden = 0: every accepted step recomputes the Jacobian, the second one is not finite
+    res = levenberg_marquardt(rj, lambda x: A @ x - b, np.zeros(4), max_iterations=100,
+                              options=LMOptions(max_step=1e3, max_broyden=0))
+    assert res.stopped == "damping" and res.steps == 1 and res.iterations == 2
+    assert np.isfinite(res.cost) and res.cost == pytest.approx(float(np.sum((A @ res.x - b) ** 2)))
+    assert res.cost < float(b @ b)  # the accepted step is kept
