@@ -646,10 +646,10 @@ def verify(gains: Gains, batch: Batch, *, vectorised: bool | None = None, skip_f
         reps = [verify(gains, b, vectorised=vectorised, skip_far=skip_far, compiler_options=compiler_options)
                 for b in batch.parts]
         cat = lambda *xs: np.concatenate([np.asarray(x) for x in xs])  # noqa: E731
-        return HardReport(*[cat(*xs) for xs in zip(*[r[:6] for r in reps])], labels=batch.labels,
-                          **{k: cat(*[getattr(r, k) for r in reps]) for k in ("settling_band_pct",
-                                                                             "pump_activity_pct")},
-                          targets=jax.tree.map(cat, *[r.targets for r in reps]))
+        # by field name, so that a field added to HardReport cannot be joined to the wrong one
+        joined = {k: cat(*[getattr(r, k) for r in reps]) for k in HardReport._fields
+                  if k not in ("labels", "targets")}
+        return HardReport(**joined, labels=batch.labels, targets=jax.tree.map(cat, *[r.targets for r in reps]))
     vec = batch.size >= 512 if vectorised is None else vectorised
     info, stepped, clearance, finite, activity = jax.device_get(
         _hard_batch(gains, batch.vehicles, batch.scenarios, batch.keys, batch.targets.settling_band_pct, vec,

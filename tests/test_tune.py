@@ -487,6 +487,10 @@ def test_verify_over_batches_is_the_parts_reports_one_after_the_other():
     assert list(both.meets) == list(r1.meets) + list(r2.meets) == [True, False, False, True]
     np.testing.assert_array_equal(both.settling_time_s, np.concatenate([r1.settling_time_s, r2.settling_time_s]))
     np.testing.assert_array_equal(both.pump_activity_pct, np.concatenate([r1.pump_activity_pct, r2.pump_activity_pct]))
+    from jaxauv.tune import HardReport
+    for k in HardReport._fields:  # every field joined with its own name's, none by position
+        if k not in ("labels", "targets"):
+            np.testing.assert_array_equal(getattr(both, k), np.concatenate([getattr(r1, k), getattr(r2, k)]), err_msg=k)
     assert both.labels == r1.labels + r2.labels
     np.testing.assert_array_equal(both.targets.settling_time_s[:, 3], np.float32([7.9, 0.5, 0.5, 7.9]))
     assert both.score() == (2, -(r1.excess() + r2.excess()))
