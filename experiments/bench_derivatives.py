@@ -8,8 +8,8 @@ on, smooth logic, seeds 0 and 1: 6 members).  For each rollout layout of the
 loss (``before``: the tree carry and the wall contact computed every period;
 ``wall``: the batch skips the contact when no member is near the wall;
 ``after``: that and the flat carry, the tuner's default; ``batched``: ``after`` in the batched
-plant layout, ``vectorised=True``; ``pairs``: ``after`` with the Jacobian as one jvp per
-(member, gain) pair, ``LossConfig.jacobian``) it times the forward
+plant layout, ``vectorised=True``; ``noremat``: ``after`` without the
+checkpointed tick, ``checkpoint_ticks=False``) it times the forward
 residuals, value_and_grad of the summed loss (reverse) and the jacfwd of the
 residuals (forward mode over the free log-gains): medians of repeated calls
 after compilation.  Prints JSON.
@@ -32,7 +32,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 LAYOUTS = {"before": dict(skip_far=False, flat_carry=False), "wall": dict(skip_far=True, flat_carry=False),
            "after": dict(skip_far=True, flat_carry=True),
            "batched": dict(skip_far=True, flat_carry=True, vectorised=True),
-           "pairs": dict(skip_far=True, flat_carry=True, jacobian="pairs")}
+           "noremat": dict(skip_far=True, flat_carry=True, checkpoint_ticks=False)}
 
 
 def median_seconds(fn, repeats):

@@ -156,19 +156,12 @@ class LossConfig:
     flat_carry: bool = True
     """The rollout's loop state as one flat array (:func:`jaxauv.simulate.rollout`; same values):
     False is the tree of small leaves, kept to measure against."""
-    jacobian: str = "jacfwd"
-    """How Levenberg-Marquardt's Jacobian is formed: ``jacfwd`` (one primal and the tangents as an
-    axis over the member batch) or ``pairs`` (one jvp per (member, free gain) pair, all pairs one
-    ``vmap`` of width members x gains, each recomputing its member's primal: wider for the batched
-    layout, at twice the arithmetic).  Same numbers to float rounding."""
     checkpoint_ticks: bool = True
     """Rematerialise each tick in the reverse pass (:func:`jaxauv.simulate.rollout`; same values
     and gradients): reverse mode stores the loop state only and recomputes each tick on the way
     back, which halved the reverse pass on XLA:CPU (docs/model.md, "Derivative cost")."""
 
     def __post_init__(self):
-        if self.jacobian not in ("jacfwd", "pairs"):
-            raise ValueError(f"tuning.jacobian must be jacfwd or pairs, got {self.jacobian!r}")
         if self.aggregate not in ("mean", "cvar", "max"):
             raise ValueError(f"tuning.aggregate must be mean, cvar or max, got {self.aggregate!r}")
         if not 0 < self.cvar_alpha <= 1:
@@ -505,48 +498,9 @@ def loss_trace_count() -> int:
     return _TRACES["loss"]
 
 
-_PAIRS = "pairs"
-
-
-def _pairs_jacobian(theta, gmap, batch: Batch, cfg):
-    # member m's jvp along gain j for every (m, j) in one vmap: its batch axis is B x n wide
-    n, B = gmap.size, batch.size
-    member, tangent = np.repeat(np.arange(B), n), np.tile(np.arange(n), B)
-    take = lambda tree: jax.tree.map(lambda x: x[member] if eqx.is_array(x) else x, tree)  # noqa: E731
-
-    def one(v, s, k, t, e):
-        def f(th):
-            traj = rollout(v, gmap.gains(th), s, key=k, vectorised=cfg.vectorised, skip_far=cfg.skip_far,
-                           batch_axis=_PAIRS, flat_carry=cfg.flat_carry)
-            return case_residuals(traj, t, cfg, v.pumps.max_flow)[0]
-        return jax.jvp(f, (theta,), (e,))
-    key_axis = None if batch.keys is None else 0
-    r, jv = jax.vmap(one, in_axes=(0, 0, key_axis, 0, 0), axis_name=_PAIRS)(
-        take(batch.vehicles), take(batch.scenarios), None if batch.keys is None else batch.keys[member],
-        take(batch.targets), jnp.eye(n, dtype=theta.dtype)[tangent])
-    scale = 1.0 / math.sqrt(B)  # batch_residuals' scaling: the sum of squares is the mean aggregate
-    r = r.reshape(B, n, -1)[:, 0]  # every pair of a member recomputed the same primal
-    jac = jnp.swapaxes(jv.reshape(B, n, -1), 1, 2).reshape(-1, n)
-    return scale * r.ravel(), scale * jac
-
-
-def _pairs_residuals_and_jacobian(theta, gmap, batch, cfg):
-    if isinstance(batch, Batches):  # the parts one after the other, each times sqrt(its weight)
-        parts = [_pairs_residuals_and_jacobian(theta, gmap, b, batch.config(i, cfg))
-                 for i, b in enumerate(batch.parts)]
-        return (jnp.concatenate([math.sqrt(w) * r for (r, _), w in zip(parts, batch.weights)]),
-                jnp.concatenate([math.sqrt(w) * j for (_, j), w in zip(parts, batch.weights)]))
-    if cfg.aggregate != "mean":
-        raise ValueError(f"tuning.aggregate = {cfg.aggregate!r} is not a sum of squares: least squares "
-                         "methods (lm) need aggregate = \"mean\"")
-    return _pairs_jacobian(theta, gmap, batch, cfg)
-
-
 def _residuals_and_jacobian(theta, gmap, batch, cfg):
     # forward mode over the <= 20 free log-gains: no trajectory is stored for a reverse pass
     _TRACES["loss"] += 1
-    if cfg.jacobian == "pairs":
-        return _pairs_residuals_and_jacobian(theta, gmap, batch, cfg)
     def f(th):
         r = batch_residuals(th, gmap, batch, cfg)
         return r, r  # one rollout: the residual rides along as the aux output

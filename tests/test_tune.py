@@ -494,26 +494,3 @@ def test_verify_over_batches_is_the_parts_reports_one_after_the_other():
     assert both.labels == r1.labels + r2.labels
     np.testing.assert_array_equal(both.targets.settling_time_s[:, 3], np.float32([7.9, 0.5, 0.5, 7.9]))
     assert both.score() == (2, -(r1.excess() + r2.excess()))
-
-
-def test_pairs_jacobian_equals_jacfwd(x64):
-    # one jvp per (member, gain) pair, all in one vmap: the same residuals and Jacobian as jacfwd
-    import dataclasses
-
-    from jaxauv.tune import _lm_residuals
-    vehicle, scen, targets = _problem(jnp.float64, duration=1.5)
-    yaw = make_scenario((0.0, 0.0, 0.0, 0.0, math.radians(5.0)), duration=1.5, logic="smooth", pipe_diameter=0.8,
-                        dtype=jnp.float64)
-    gmap = GainMap.for_axes(io.recommended_gains(), ["pitch", "yaw"], 0.1)
-    gmap = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64) if eqx.is_inexact_array(x) else x, gmap)
-    batch = make_batch([("pitch", scen, targets), ("yaw", yaw, targets)], [("paper", vehicle)], [0])
-    cfg = LossConfig(width=1e-2, vectorised=True)
-    th = gmap.theta0() + 0.1
-    r, J = (np.asarray(x) for x in _lm_jacobian(th, gmap, batch, cfg))
-    rp, Jp = (np.asarray(x) for x in _lm_jacobian(th, gmap, batch, dataclasses.replace(cfg, jacobian="pairs")))
-    assert J.shape == Jp.shape == (r.size, 8) and np.linalg.norm(J[: r.size // 2]) > 0  # both members act
-    np.testing.assert_allclose(rp, r, rtol=1e-10, atol=1e-14)
-    np.testing.assert_allclose(rp, np.asarray(_lm_residuals(th, gmap, batch, cfg)), rtol=1e-10, atol=1e-14)
-    np.testing.assert_allclose(Jp, J, rtol=1e-8, atol=1e-12 * np.abs(J).max())
-    with pytest.raises(ValueError, match="jacobian"):
-        LossConfig(jacobian="reverse")
