@@ -1,6 +1,7 @@
 """Levenberg-Marquardt, Adam and CMA-ES on the same batch, residual loss, rollout and hard check.
 
-    python experiments/tune_compare.py [--json] [--budget-s 240] [--check-every 5] [--methods lm,lm_exact,adam,cma]
+    python experiments/tune_compare.py [--json] [--budget-s 240] [--check-every 5]
+        [--methods lm,lm_check2,lm_exact,adam,cma]
         [--layout tree|vec|vec_opts]
 
 One process, one scenario batch (experiments/scenarios/table10.toml on the
@@ -10,7 +11,7 @@ search differs.  The loss is the sum of squares of the residual vector
 (jaxauv.tune.case_residuals): Levenberg-Marquardt works on the residuals
 themselves (Jacobian by forward mode, Broyden-updated between true ones;
 ``lm_exact`` recomputes it after every accepted step, the solver before
-the updates), Adam on the gradient of their sum of
+the updates; ``lm_check2`` is ``lm`` with its hard check after every second step), Adam on the gradient of their sum of
 squares (reverse mode), CMA-ES on the same sum of squares, so "CMA-ES on the
 scalarised residual loss" is the ``cma`` entry.  Two problems: the 8 pitch and
 yaw gains free, then all 20 (the 12 others only act through the coupling).
@@ -118,7 +119,7 @@ def run(axes, spec, hand, budget, check_every, popsize, methods):
     verify(gmap.gains(theta0), verify_batch)
     jax.block_until_ready(_lm_residuals(theta0, gmap, train, cfg))
     compile_s["verify_and_forward"] = time.perf_counter() - t
-    if {"lm", "lm_exact"} & set(methods):
+    if {"lm", "lm_exact", "lm_check2"} & set(methods):
         t = time.perf_counter()
         jax.block_until_ready(_lm_jacobian(theta0, gmap, train, cfg))
         compile_s["lm"] = time.perf_counter() - t
@@ -136,6 +137,9 @@ def run(axes, spec, hand, budget, check_every, popsize, methods):
     if "lm" in methods:
         results["lm"] = lm_tune(gmap, train, cfg, steps=1000, verify_batch=verify_batch, check_every=1,
                                 stop_at_target=True, max_seconds=budget)
+    if "lm_check2" in methods:  # the same LM, its hard check after every second accepted step only
+        results["lm_check2"] = lm_tune(gmap, train, cfg, steps=1000, verify_batch=verify_batch, check_every=2,
+                                       stop_at_target=True, max_seconds=budget)
     if "lm_exact" in methods:  # the solver before Broyden updates: a true Jacobian after every accepted step
         results["lm_exact"] = lm_tune(gmap, train, cfg, steps=1000, verify_batch=verify_batch, check_every=1,
                                       stop_at_target=True, max_seconds=budget,
@@ -155,7 +159,7 @@ def run(axes, spec, hand, budget, check_every, popsize, methods):
                and summ[n]["seconds_to_target"] is not None]
         return min(got)[1] if got else next((n for n in names if n in summ), None)
 
-    g, c = best(("lm", "lm_exact", "adam")), "cma" if "cma" in summ else None
+    g, c = best(("lm", "lm_check2", "lm_exact", "adam")), "cma" if "cma" in summ else None
     pick = lambda name, key: None if name is None else summ[name][key]  # noqa: E731
     return {
         "n_params": gmap.size,
@@ -188,12 +192,14 @@ def main():
     ap.add_argument("--layout", choices=("tree", "vec", "vec_opts"), default=None,
                     help="plant layout and compile options of every method's loss (LossConfig.vectorised, "
                          ".compiler_options; default: the tuning file's)")
-    ap.add_argument("--methods", default="lm,adam,cma", help="comma-separated subset of lm, lm_exact (LM without Broyden updates), adam, cma")
+    ap.add_argument("--methods", default="lm,adam,cma", help="comma-separated subset of lm, lm_check2 (LM, hard check every second step), "
+                    "lm_exact (LM without Broyden updates), adam, cma")
     args = ap.parse_args()
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    bad = [m for m in methods if m not in ("lm", "lm_exact", "adam", "cma")]
+    known = ("lm", "lm_check2", "lm_exact", "adam", "cma")
+    bad = [m for m in methods if m not in known]
     if bad or not methods:
-        ap.error(f"--methods: unknown {bad or methods}; choose from lm, lm_exact, adam, cma")
+        ap.error(f"--methods: unknown {bad or methods}; choose from {', '.join(known)}")
     # the nominal problem: the paper vehicle only (the file's robustness sets are tune_gains.py's),
     # noise seeds 0 and 1: 3 commands x 2 seeds = 6 members
     full = io.load_tuning(SCENARIO)
