@@ -9,8 +9,7 @@ loss (``before``: the tree carry and the wall contact computed every period;
 ``wall``: the batch skips the contact when no member is near the wall;
 ``after``: that and the flat carry, the tuner's default; ``batched``: ``after`` in the batched
 plant layout, ``vectorised=True``; ``noremat``: ``after`` without the
-checkpointed tick, ``checkpoint_ticks=False``; ``barrier``: the checkpointed tick with
-``jax.checkpoint``'s optimisation barrier, the tuner's loss before this round) it times the forward
+checkpointed tick, ``checkpoint_ticks=False``) it times the forward
 residuals, value_and_grad of the summed loss (reverse) and the jacfwd of the
 residuals (forward mode over the free log-gains): medians of repeated calls
 after compilation.  Prints JSON.
@@ -33,8 +32,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 LAYOUTS = {"before": dict(skip_far=False, flat_carry=False), "wall": dict(skip_far=True, flat_carry=False),
            "after": dict(skip_far=True, flat_carry=True),
            "batched": dict(skip_far=True, flat_carry=True, vectorised=True),
-           "noremat": dict(skip_far=True, flat_carry=True, checkpoint_ticks=False),
-           "barrier": dict(skip_far=True, flat_carry=True, checkpoint_ticks="barrier")}
+           "noremat": dict(skip_far=True, flat_carry=True, checkpoint_ticks=False)}
 
 
 def median_seconds(fn, repeats):

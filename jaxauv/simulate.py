@@ -214,7 +214,7 @@ def trace_count() -> int:
 def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
             vectorised: bool = False, gradient_window: int | None = None, skip_far: bool = False,
             batch_axis: str | tuple | None = None, flat_carry: bool = False,
-            checkpoint_ticks: bool | str = False) -> Trajectory:
+            checkpoint_ticks: bool = False) -> Trajectory:
     """Un-jitted closed loop (compose it inside your own jit / vmap / grad).
 
     ``vectorised=True`` selects the plant layout made for ``jax.vmap`` over many
@@ -253,12 +253,7 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
     intermediates (its plant substeps included) on the way back.  The same
     arithmetic (values and derivatives agree to float rounding: XLA fuses the
     rematerialised program differently); only reverse mode's cost moves.
-    ``True`` lets XLA merge the recomputation with other work (``prevent_cse=False``: inside
-    the scan nothing can be hoisted out of the backward loop anyway); ``"barrier"`` keeps
-    ``jax.checkpoint``'s default optimisation barrier, to measure against.
     """
-    if checkpoint_ticks not in (False, True, "barrier"):
-        raise ValueError(f"rollout: checkpoint_ticks must be False, True or 'barrier', got {checkpoint_ticks!r}")
     _TRACES["rollout"] += 1
     sensors = scenario.sensors
     if sensors is not None and key is None:
@@ -320,8 +315,7 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
     carry_layout = _FlatLayout(carry0) if flat_carry else _TreeLayout()
     out_layout = _OUT if flat_carry else _TreeOutputs()
     (floats, others), (outs, fix_valid) = jax.lax.scan(
-        jax.checkpoint(tick, prevent_cse=checkpoint_ticks == "barrier") if checkpoint_ticks else tick,
-        carry_layout.pack(carry0),
+        jax.checkpoint(tick) if checkpoint_ticks else tick, carry_layout.pack(carry0),
         (setpoints, keys, jnp.arange(scenario.ticks), currents))
     _, ctrl, _ = carry_layout.unpack(floats, others)
     eta, nu, meas, cmd, flows, pump, clearance, force, station, angle = out_layout.unpack_stacked(outs)

@@ -156,15 +156,12 @@ class LossConfig:
     flat_carry: bool = True
     """The rollout's loop state as one flat array (:func:`jaxauv.simulate.rollout`; same values):
     False is the tree of small leaves, kept to measure against."""
-    checkpoint_ticks: bool | str = True
+    checkpoint_ticks: bool = True
     """Rematerialise each tick in the reverse pass (:func:`jaxauv.simulate.rollout`; same values
     and gradients): reverse mode stores the loop state only and recomputes each tick on the way
-    back, which halved the reverse pass on XLA:CPU (docs/model.md, "Derivative cost").
-    ``"barrier"``: with ``jax.checkpoint``'s optimisation barrier, kept to measure against."""
+    back, which halved the reverse pass on XLA:CPU (docs/model.md, "Derivative cost")."""
 
     def __post_init__(self):
-        if self.checkpoint_ticks not in (False, True, "barrier"):
-            raise ValueError(f"tuning.checkpoint_ticks must be false, true or \"barrier\", got {self.checkpoint_ticks!r}")
         if self.aggregate not in ("mean", "cvar", "max"):
             raise ValueError(f"tuning.aggregate must be mean, cvar or max, got {self.aggregate!r}")
         if not 0 < self.cvar_alpha <= 1:

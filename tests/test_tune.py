@@ -369,11 +369,6 @@ def test_truncated_backpropagation_keeps_values_and_cuts_gradients():
     # (the same arithmetic; XLA fuses the rematerialised program differently: float32 rounding apart)
     assert float(remat[0]) == pytest.approx(float(full[0]), rel=1e-6)
     np.testing.assert_allclose(np.asarray(remat[1]), np.asarray(full[1]), rtol=1e-5, atol=1e-9)
-    barrier = jax.jit(jax.value_and_grad(lambda p: pitch_sum(p, None, "barrier")))(base.P)
-    assert float(barrier[0]) == pytest.approx(float(full[0]), rel=1e-6)
-    np.testing.assert_allclose(np.asarray(barrier[1]), np.asarray(remat[1]), rtol=1e-5, atol=1e-9)
-    with pytest.raises(ValueError, match="checkpoint_ticks"):
-        rollout(vehicle, base, scen, checkpoint_ticks="always")
     assert np.linalg.norm(np.asarray(full[1])) > 0
     assert np.all(np.isfinite(np.asarray(cut[1])))
     # later windows no longer see how the gains moved the state at their start: a smaller sensitivity
