@@ -153,13 +153,17 @@ def levenberg_marquardt(residual_and_jacobian, residual, x0, *, max_iterations: 
         return LMResult(x, cost, iterations, evaluations, history, "callback", 0)
 
     def refresh():
-        # the true residual and Jacobian at x in place of the updated ones; False when not finite
+        # the true residual and Jacobian at x in place of the updated ones; when they are not
+        # finite, False and r, cost left as they were (the caller's, at x)
         nonlocal r, J, cost, iterations, stale
-        r, J = exact(x)
-        iterations, stale, cost = iterations + 1, 0, float(r @ r)
+        r_true, J_true = exact(x)
+        iterations, stale = iterations + 1, 0
         if history:  # the entry that led here paid for this Jacobian
             history[-1]["seconds"] = time.perf_counter() - t0
-        return bool(np.all(np.isfinite(r)) and np.all(np.isfinite(J)))
+        if not (np.all(np.isfinite(r_true)) and np.all(np.isfinite(J_true))):
+            return False
+        r, J, cost = r_true, J_true, float(r_true @ r_true)
+        return True
 
     while True:
         g = J.T @ r
@@ -220,6 +224,7 @@ def levenberg_marquardt(residual_and_jacobian, residual, x0, *, max_iterations: 
             J = J + np.outer(r_new - model, step) / float(step @ step)
             r, cost, stale, updates = r_new, cost_new, stale + 1, updates + 1
             continue
+        r, cost = r_new, cost_new  # at x now: what is kept if the Jacobian there is not finite
         if not refresh():
             stopped = "damping"  # a finite residual with a non-finite Jacobian: stop at this point
             break

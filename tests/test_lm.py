@@ -171,7 +171,7 @@ def test_a_non_finite_refreshed_jacobian_stops_at_the_last_finite_point(bad):
 
     def rj(x):
         calls["n"] += 1
-        return A @ x - b, A if calls["n"] == 1 else np.full_like(A, bad)
+        return (A @ x - b, A) if calls["n"] == 1 else (np.full(len(b), bad), np.full_like(A, bad))
     # max_broyden = 0: every accepted step recomputes the Jacobian, the second one is not finite
     res = levenberg_marquardt(rj, lambda x: A @ x - b, np.zeros(4), max_iterations=100,
                               options=LMOptions(max_step=1e3, max_broyden=0))
