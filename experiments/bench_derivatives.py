@@ -56,6 +56,9 @@ def main():
                     help="comma list of what to time (forward is always timed: the ratios need it)")
     args = ap.parse_args()
     which = set(args.derivatives.split(","))
+    bad = [x for x in args.layouts.split(",") if x not in LAYOUTS] + sorted(which - {"forward", "reverse", "jacfwd"})
+    if bad:
+        ap.error(f"unknown layout or derivative {bad}")
     full = io.load_tuning(os.path.join(HERE, "scenarios", "table10.toml"))
     spec = full._replace(plants=full.plants[:1], seeds=(0, 1))
     axes = AXES if args.axes == "all" else tuple(args.axes.split(","))
