@@ -129,7 +129,7 @@ def batch_setpoints(batch, seed=0):
 
 
 def bench_batched(vehicle, gains, scenario, batch, repeats, devices=1, sensors=False, attitude_filter=True,
-                  compiler_options=None):
+                  compiler_options=None, sensor_arrays=False):
     """jit(vmap(rollout)); with devices > 1 the batch axis is sharded over host devices
     (one XLA CPU device per core runs its half single-threaded, instead of splitting
     every small kernel across threads)."""
@@ -149,7 +149,7 @@ def bench_batched(vehicle, gains, scenario, batch, repeats, devices=1, sensors=F
 
     def one(sp, key):  # the batched plant layout, as jaxauv.simulate_batch uses it
         return jaxauv.rollout(vehicle, gains, eqx.tree_at(lambda s: s.setpoint, scenario, sp), vectorised=True,
-                              key=key)
+                              key=key, _sensor_arrays=sensor_arrays)
 
     if compiler_options is None:  # what jaxauv.simulate_batch and the robustness study compile with
         compiler_options = batch_compiler_options()
@@ -185,7 +185,8 @@ def bench_levers(vehicle, gains, scenario, batch, rounds, devices, levers):
     alternating calls (so every lever sees the same load); steps/s from each lever's median call.
 
     Levers: ``base``; ``nowall`` (open water: what the wall costs); ``batch=B``
-    (another batch size); ``sensors`` (the sensor chain on); ``sensors-jaxbits`` (the chain drawing its
+    (another batch size); ``sensors`` (the sensor chain on, its batched layout); ``sensors-arrays`` (the chain on the per-vehicle arrays
+    inside the batch, the layout before); ``sensors-jaxbits`` (the chain drawing its
     noise words with ``jax.random.bits`` instead of its unrolled hash); ``nomat`` (the plant without its stored shared
     values, ``jaxauv._util.materialise``); ``before`` (nomat and xla-default
     together); ``xla-default`` (compiled without the batch's compile
@@ -209,9 +210,9 @@ def bench_levers(vehicle, gains, scenario, batch, rounds, devices, levers):
             sc = eqx.tree_at(lambda s: s.pipe.wall, scenario, None, is_leaf=lambda x: x is None)
         elif lever.startswith("batch="):
             b = int(lever.split("=", 1)[1])
-        elif lever not in ("base", "sensors", "sensors-jaxbits"):
+        elif lever not in ("base", "sensors", "sensors-jaxbits", "sensors-arrays"):
             raise SystemExit(f"--levers: unknown lever {lever!r} (base, nomat, before, nowall, batch=B, xla-default, "
-                             f"xla:OPT=V[+OPT=V], sensors, sensors-jaxbits)")
+                             f"xla:OPT=V[+OPT=V], sensors, sensors-jaxbits, sensors-arrays)")
         if lever in ("nomat", "before"):
             import jaxauv.dynamics as dyn, jaxauv.plant as pl, jaxauv.wall as wl
             saved = pl.materialise
@@ -230,7 +231,7 @@ def bench_levers(vehicle, gains, scenario, batch, rounds, devices, levers):
                 sn._random_bits = saved
         else:
             r = bench_batched(vehicle, gains, sc, b, 1, devices=devices, compiler_options=opts,
-                              sensors=lever == "sensors")
+                              sensors=lever.startswith("sensors"), sensor_arrays=lever == "sensors-arrays")
         calls[lever] = r["call"]
         info[lever] = dict(batch=b, compile_s=r["compile_s"], times=[])
     finals = {}

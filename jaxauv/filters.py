@@ -194,17 +194,28 @@ def _sorted_rows(v):
     vectorises across a batch; ``jnp.sort`` there costs as much as the rest of
     the sensor chain together.
     """
-    rows = [v[i] for i in range(v.shape[0])]
+    return sort_network([v[i] for i in range(v.shape[0])])
+
+
+def sort_network(values):
+    """A list of same-shape arrays (scalars per vehicle in a batch) sorted elementwise by
+    :func:`_merge_network`'s compare-exchanges: min/max only, so exact whatever the layout."""
+    rows = list(values)
     for a, b in _merge_network(len(rows)):
         rows[a], rows[b] = jnp.minimum(rows[a], rows[b]), jnp.maximum(rows[a], rows[b])
     return rows
 
 
-def _median_rows(v):
-    """Median along axis 0 of a small (n, ch) array; XLA drops the comparators the middle rows do not need."""
-    rows = _sorted_rows(v)
+def median_network(values):
+    """Elementwise median of a list of same-shape arrays; XLA drops the comparators the middle does not need."""
+    rows = sort_network(values)
     n = len(rows)
     return rows[n // 2] if n % 2 else 0.5 * (rows[n // 2 - 1] + rows[n // 2])
+
+
+def _median_rows(v):
+    """Median along axis 0 of a small (n, ch) array."""
+    return median_network([v[i] for i in range(v.shape[0])])
 
 
 def _masked_median(v, mask):

@@ -36,13 +36,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._util import as_float, check_field, wrap_angle
-from .dynamics import PlantState
-from .filters import (AttitudeFilter, Hampel, HampelState, KalmanFusion, KalmanState, SlidingAverage,
+from ._util import as_float, check_field, materialise, safe_sqrt, sincos, wrap_angle
+from .dynamics import PlantState, _body_to_earth, _trig
+from .filters import (MAD_TO_SIGMA, AttitudeFilter, Hampel, HampelState, KalmanFusion, KalmanState, SlidingAverage,
                       SlidingState, accel_to_pipe, attitude_filter_init, attitude_filter_step, attitude_gain,
-                      hampel_init, hampel_step, kalman_init, kalman_step, sliding_init, sliding_step)
+                      hampel_init, hampel_step, kalman_init, kalman_step, median_network, sliding_init, sliding_step)
 from .imu import IMU, IMUReading, IMUState, IMUTruth, imu_init, imu_step_with_noise, paper_imu
-from .sonar import Pipe, SonarArray, paper_sonars, triangulate, wall_distances
+from .sonar import _PARALLEL_SIN2, Pipe, SonarArray, paper_sonars, triangulate, wall_distances
 
 ESTIMATORS = ("kalman", "sliding", "raw")
 
@@ -425,3 +425,304 @@ def sensors_step(params: Sensors, state: SensorState, inputs: tuple[PlantState, 
     """
     state, reading = sensors_measure(params, state, inputs, key, noise=noise)
     return sensors_estimate(params, state, reading, inputs[1])
+
+
+# ---------------------------------------------------------------------------------------- batched layout
+#
+# The same chain written on per-component scalars (what the batched rollout carries): under ``vmap``
+# every value is then a (batch,) array, so no kernel loops over a minor axis of 2 or 3 (the beams, the
+# Hampel window's channels, the Kalman blocks) and the loop state needs no layout changes between
+# batch-major and batch-minor arrays.  Every float expression is the array code's, in the same order,
+# so one vehicle gets the same numbers to the bit (tested against sensors_step); the arrays stay the
+# reference and what the device side, the host loop and the firmware replay use.  The state is a dict
+# of tuples of scalars: unpack_state / pack_state convert from and to SensorState.
+
+def _at(x, i):
+    """Component ``i`` of a parameter given as a scalar (shared by every component) or a vector."""
+    x = jnp.asarray(x)
+    return x if x.ndim == 0 else x.reshape(-1)[i if x.size > 1 else 0]
+
+
+def _div(x, d, i):
+    """x / component i of ``d`` as the array code computes it: XLA rewrites an array divided by a broadcast
+    scalar as a multiplication by its reciprocal (not the same bits as the division), so a scalar ``d`` is
+    applied that way here and a vector one is divided by."""
+    d = jnp.asarray(d)
+    return x * (1.0 / d.reshape(())) if d.size == 1 else x / d.reshape(-1)[i]
+
+
+def _round_c(x, lsb, i, on: bool):
+    """:func:`jaxauv.imu._round` of component i (the division as :func:`_div`)."""
+    return jnp.round(_div(x, lsb, i)) * _at(lsb, i) if on else x
+
+
+def _col(a):
+    return tuple(a[i] for i in range(a.shape[0]))
+
+
+def unpack_state(state: SensorState) -> dict:
+    """A :class:`SensorState` as per-component scalars (the prefilled Hampel window only).
+
+    Keys: ``drift``, ``reference`` (IMU, 3 each); ``window`` (7 x B, oldest first), ``last``, ``accepted``
+    (Hampel, B each); ``sliding`` (the sliding average's arrays, as they are); ``mean`` (axis x (p, v)),
+    ``cov`` (axis x row x column) of the Kalman prior; ``attitude``, ``fix``, ``estimate``, ``nu_prev``,
+    ``attitude0``, ``tick``.
+    """
+    h = state.hampel
+    if h.valid is not None:
+        raise ValueError("sensors: the batched layout needs the prefilled Hampel window (sensors_init's)")
+    return dict(drift=_col(state.imu.drift), reference=_col(state.imu.reference),
+                window=tuple(_col(h.values[k]) for k in range(h.values.shape[0])),
+                last=_col(h.last), accepted=_col(h.accepted), sliding=state.sliding,
+                mean=tuple(_col(state.kalman.mean[i]) for i in range(2)),
+                cov=tuple(tuple(_col(state.kalman.cov[i, j]) for j in range(2)) for i in range(2)),
+                attitude=_col(state.attitude), fix=_col(state.fix), estimate=_col(state.estimate),
+                nu_prev=_col(state.nu_prev), attitude0=_col(state.attitude0), tick=state.tick)
+
+
+def pack_state(c: dict) -> SensorState:
+    """The inverse of :func:`unpack_state`."""
+    st = jnp.stack
+    return SensorState(
+        imu=IMUState(drift=st(c["drift"]), reference=st(c["reference"])),
+        hampel=HampelState(values=st([st(r) for r in c["window"]]), valid=None, last=st(c["last"]),
+                           accepted=st(c["accepted"])),
+        sliding=c["sliding"],
+        kalman=KalmanState(mean=st([st(m) for m in c["mean"]]), cov=st([st([st(r) for r in a]) for a in c["cov"]])),
+        attitude=st(c["attitude"]), fix=st(c["fix"]), estimate=st(c["estimate"]), nu_prev=st(c["nu_prev"]),
+        attitude0=st(c["attitude0"]), tick=c["tick"])
+
+
+def split_noise(noise: SensorNoise) -> dict:
+    """A :class:`SensorNoise` (any leading shape, e.g. (ticks,)) as per-component arrays of that shape."""
+    b = noise.uniforms.shape[-1]
+    return dict(imu=tuple(tuple(noise.imu[..., r, i] for i in range(3)) for r in range(4)),
+                normals=tuple(noise.normals[..., i] for i in range(b + 1)),
+                uniforms=tuple(noise.uniforms[..., i] for i in range(b)))
+
+
+def _imu_components(p: IMU, c: dict, attitude, rates, accel, n):
+    """:func:`jaxauv.imu.imu_step_with_noise` on components: (drift, (attitude, rates, accel))."""
+    dt = jnp.result_type(attitude[0], p.attitude_noise)
+    n_att, n_rate, n_acc, n_drift = n
+    sqrt_t = jnp.sqrt(p.period)
+    att, rat, acc, drift = [], [], [], []
+    for i in range(3):
+        a = attitude[i] - c["reference"][i] + _at(p.attitude_bias, i) + c["drift"][i] + _at(p.attitude_noise, i) * n_att[i]
+        att.append(_round_c(wrap_angle(a), p.attitude_lsb, i, p.quantise).astype(dt))
+        rat.append(_round_c(rates[i] + _at(p.rate_bias, i) + _at(p.rate_noise, i) * n_rate[i], p.rate_lsb, i,
+                            p.quantise).astype(dt))
+        acc.append(_round_c(accel[i] + _at(p.accel_noise, i) * n_acc[i], p.accel_lsb, i, p.quantise).astype(dt))
+        d = c["drift"][i] + _at(p.attitude_drift, i) * _at(sqrt_t, i) * n_drift[i]
+        drift.append(d.astype(c["drift"][i].dtype))
+    return tuple(drift), (tuple(att), tuple(rat), tuple(acc))
+
+
+def _ranges_components(params: Sensors, pipe: Pipe, eta, trig, noise: dict):
+    """:func:`_sonar_readings` (with :func:`jaxauv.sonar.wall_distances`) one beam at a time; ``trig`` is
+    :func:`jaxauv.dynamics._trig` of the attitude ``eta[3:6]``."""
+    son = params.sonars
+    s_dir, c_dir = sincos(son.angles + son.angle_errors)  # beam (y, z) = (cos, -sin), as beam_directions
+    m = son.mounts
+    radius2 = pipe.radius ** 2
+    ranges, echo = [], []
+    for b in range(son.angles.shape[-1]):
+        _, py, pz = _body_to_earth(trig, m[b, 0], m[b, 1], m[b, 2])
+        py, pz = py + eta[1], pz + eta[2]
+        _, dy, dz = _body_to_earth(trig, 0.0, c_dir[b], -s_dir[b])
+        a = dy * dy + dz * dz
+        h = py * dy + pz * dz
+        cc = py * py + pz * pz - radius2
+        disc = h * h - a * cc
+        s = safe_sqrt(disc)
+        hit = (a > _PARALLEL_SIN2) & (disc >= 0)
+        near = h < 0
+        a_safe = jnp.where(hit, a, 1.0)
+        den = jnp.where(near | ~hit, 1.0, h + s)
+        den = jnp.where(den == 0, 1.0, den)
+        t = jnp.where(near, (s - h) / a_safe, -cc / den)
+        t = jnp.where(hit & (t >= 0), t, son.max_range)
+        true = jnp.minimum(t, son.max_range)
+        noisy = (true + _at(params.range_noise, b) * noise["normals"][b]) * _at(params.sound_speed_ratio, b)
+        noisy = _round_c(noisy, params.range_lsb, b, params.quantise)
+        u = noise["uniforms"][b]
+        dropped = u < _at(params.dropout, b)
+        spiked = ~dropped & (u < _at(params.dropout, b) + _at(params.spike, b))
+        ranges.append(jnp.where(spiked, son.max_range, noisy))
+        echo.append(~dropped)
+    return tuple(ranges), tuple(echo)
+
+
+def _attitude_components(p, x, attitude, rates):
+    """:func:`jaxauv.filters.attitude_filter_step` on components."""
+    s_phi, c_phi = sincos(x[0])
+    s_th, c_th = sincos(x[1])
+    rp, rq, rr = rates
+    lateral = rq * s_phi + rr * c_phi
+    c_th = jnp.where(jnp.abs(c_th) < 1e-3, jnp.where(c_th < 0, -1e-3, 1e-3), c_th)
+    ts = p.period.astype(x[0].dtype)
+    k = p.gain.astype(x[0].dtype)
+    pred = (x[0] + ts * (rp + lateral * s_th / c_th), x[1] + ts * (rq * c_phi - rr * s_phi),
+            x[2] + ts * lateral / c_th)
+    est = [xi + k * wrap_angle(m - xi) for xi, m in zip(pred, attitude)]
+    return (est[0], est[1], wrap_angle(est[2]))
+
+
+def _hampel_components(p: Hampel, c: dict, ranges, valid, store=lambda t: t):
+    """:func:`jaxauv.filters.hampel_step` on the prefilled window, one channel at a time, the median by
+    :func:`jaxauv.filters.median_network` (compare-exchanges on scalars: the same selections)."""
+    window, tests, xs, oks = [[] for _ in c["window"]], [], [], []
+    for ch, x in enumerate(ranges):
+        old = [row[ch] for row in c["window"]]
+        x = x.astype(old[0].dtype)
+        ok = valid[ch] & (x >= _at(p.lower, ch)) & (x <= _at(p.upper, ch))
+        values = [jnp.where(ok, new, v) for new, v in zip(old[1:] + [x], old)]
+        med = median_network(values)
+        mad = median_network([jnp.abs(v - med) for v in values])
+        threshold = jnp.maximum(_at(p.n_sigma, ch) * MAD_TO_SIGMA * mad, _at(p.floor, ch))
+        tests.append((med, threshold))
+        xs.append(x)
+        oks.append(ok)
+        for k, v in enumerate(values):
+            window[k].append(v)
+    # the medians stored before the decisions that read them: in a batch each output is its own kernel,
+    # and the last value and the flag would each recompute both medians
+    tests = store(tests)
+    accepted = tuple(ok & (jnp.abs(x - med) <= thr) for ok, x, (med, thr) in zip(oks, xs, tests))
+    last = tuple(jnp.where(a, x, old) for a, x, old in zip(accepted, xs, c["last"]))
+    return tuple(tuple(r) for r in window), last, tuple(accepted)
+
+
+def _triangulate3(ranges, ok, nominal: SonarArray, pipe_radius, previous, trig, min_quality=0.02,
+                  store=lambda t: t):
+    """:func:`jaxauv.sonar.triangulate` for three beams with (3, 3) mounts and an attitude (``trig``, its
+    :func:`jaxauv.dynamics._trig`), on components."""
+    dtype = ranges[0].dtype
+    angles = jnp.broadcast_to(jnp.asarray(nominal.angles, dtype), (3,))
+    mounts = jnp.asarray(nominal.mounts, dtype)
+    s_dir, c_dir = sincos(angles)
+    beam_ok, points = [], []
+    for b in range(3):
+        r = ranges[b]
+        good = jnp.isfinite(r) & (r >= nominal.min_range) & (r <= nominal.max_range) & ok[b]
+        r = jnp.where(good, r, 1.0)
+        _, ey, ez = _body_to_earth(trig, mounts[b, 0], mounts[b, 1] + r * c_dir[b], mounts[b, 2] + r * -s_dir[b])
+        beam_ok.append(good)
+        points.append((ey, ez))
+    p0, p1, p2 = points
+    b_ = (p1[0] - p0[0], p1[1] - p0[1])
+    c_ = (p2[0] - p0[0], p2[1] - p0[1])
+    d_ = (c_[0] - b_[0], c_[1] - b_[1])
+    sides2 = (b_[0] ** 2 + b_[1] ** 2) + (c_[0] ** 2 + c_[1] ** 2) + (d_[0] ** 2 + d_[1] ** 2)
+    cross = b_[0] * c_[1] - b_[1] * c_[0]
+    points, quality = store((points, 2.0 * np.sqrt(3.0) * jnp.abs(cross) / jnp.where(sides2 > 0, sides2, 1.0)))
+    valid = beam_ok[0] & beam_ok[1] & beam_ok[2] & (quality >= min_quality)
+    # an invalid reading is swapped for points on a centred circle before any division (as triangulate)
+    rs, rc = sincos(jnp.asarray(2.0 * np.pi * np.arange(3) / 3, dtype))
+    safe = [(jnp.where(valid, p[0], pipe_radius * rc[b]), jnp.where(valid, p[1], pipe_radius * -rs[b]))
+            for b, p in enumerate(points)]
+    p0, p1, p2 = safe
+    b_ = (p1[0] - p0[0], p1[1] - p0[1])
+    c_ = (p2[0] - p0[0], p2[1] - p0[1])
+    n = (-b_[1], b_[0])
+    l1 = (c_[0] * (c_[0] - b_[0]) + c_[1] * (c_[1] - b_[1])) / (2.0 * (b_[0] * c_[1] - b_[1] * c_[0]))
+    centre = (p0[0] + 0.5 * b_[0] + l1 * n[0], p0[1] + 0.5 * b_[1] + l1 * n[1])
+    prev = tuple(jnp.asarray(x, dtype) for x in previous)
+    return (jnp.where(valid, -centre[0], prev[0]), jnp.where(valid, -centre[1], prev[1])), valid
+
+
+def _kalman_components(p: KalmanFusion, mean, cov, z, accel, ok):
+    """:func:`jaxauv.filters.kalman_step` one axis at a time: (mean, cov, filtered position)."""
+    dtype = mean[0][0].dtype
+    r2 = jnp.broadcast_to(p.measurement_std, (2,)).astype(dtype) ** 2
+    q2 = jnp.broadcast_to(p.accel_noise_density, (2,)).astype(dtype) ** 2
+    T = p.period.astype(dtype)
+    new_mean, new_cov, position = [], [], []
+    for i in range(2):
+        x0, x1 = mean[i]
+        (p00, p01), (p10, p11) = cov[i]
+        inv = 1.0 / (p00 + r2[i])  # the gain's (2,) / broadcast (2, 1) is a reciprocal times in XLA (see _div)
+        k0 = jnp.where(ok, p00 * inv, 0.0)
+        k1 = jnp.where(ok, p10 * inv, 0.0)
+        innovation = z[i].astype(dtype) - x0
+        x0, x1 = x0 + k0 * innovation, x1 + k1 * innovation
+        u00, u01, u10, u11 = p00 - k0 * p00, p01 - k0 * p01, p10 - k1 * p00, p11 - k1 * p01
+        p00, p01, p11 = 0.5 * (u00 + u00), 0.5 * (u01 + u10), 0.5 * (u11 + u11)
+        position.append(x0)
+        a = accel[i].astype(dtype)
+        new_mean.append((x0 + T * x1 + 0.5 * T * T * a, x1 + T * a))
+        n00 = p00 + 2.0 * T * p01 + T * T * p11 + q2[i] * T ** 3 / 3.0
+        n01 = p01 + T * p11 + q2[i] * T ** 2 / 2.0
+        n11 = p11 + q2[i] * T
+        new_cov.append(((n00, n01), (n01, n11)))
+    return tuple(new_mean), tuple(new_cov), tuple(position)
+
+
+def sensors_step_components(params: Sensors, c: dict, inputs: tuple[PlantState, Pipe], noise: dict):
+    """:func:`sensors_step` on the batched layout: ``c`` from :func:`unpack_state`, ``noise`` one tick of
+    :func:`split_noise`.  Returns ``(c, (measurement (5,), fix_valid))``, the numbers of sensors_step."""
+    plant, pipe = inputs
+    eta = tuple(plant.eta[i] for i in range(6))
+    nu = tuple(plant.nu[i] for i in range(6))
+    # device side: IMU (truth from the velocities' difference, as sensors_measure) and sonars
+    w, v = nu[3:], nu[:3]
+    cross = (w[1] * v[2] - w[2] * v[1], w[2] * v[0] - w[0] * v[2], w[0] * v[1] - w[1] * v[0])
+    accel_body = tuple(_div(nu[i] - c["nu_prev"][i], params.imu.period, i) + cross[i] for i in range(3))
+    drift, (imu_att, imu_rates, imu_acc) = _imu_components(params.imu, c, eta[3:6], nu[3:6], accel_body,
+                                                           noise["imu"])
+    # Shared values are stored before their readers (materialise, as the batched plant does): in a batch
+    # each output is its own kernel, and each would recompute what it reads (the attitude's trigonometry
+    # in every beam, wall point and Kalman entry).  Optimisation barriers do not stop that in this XLA.
+    store = lambda tree: materialise(tree, eta[1])  # noqa: E731
+    ranges, echo = _ranges_components(params, pipe, eta, store(_trig(eta[3], eta[4], eta[5])), noise)
+    ranges = store(ranges)
+    surge = nu[0] + params.surge_noise * noise["normals"][-1]
+
+    # host side
+    att = [imu_att[i] + c["attitude0"][i] for i in range(3)]
+    attitude = (att[0], att[1], wrap_angle(att[2]))
+    if params.attitude_filter is None:
+        att_state = c["attitude"]
+    else:
+        att_state = attitude = _attitude_components(params.attitude_filter, c["attitude"], attitude, imu_rates)
+    attitude = store(attitude)
+    if params.attitude_filter is not None:
+        att_state = attitude
+    trig = store(_trig(*attitude))
+
+    due = True if params.sonar_every == 1 else (c["tick"] % params.sonar_every) == 0
+    window, last, accepted = _hampel_components(params.hampel, c, ranges, tuple(e & due for e in echo), store)
+    if params.sonar_every > 1:
+        window, last, accepted = jax.tree.map(lambda new, old: jnp.where(due, new, old), (window, last, accepted),
+                                              (c["window"], c["last"], c["accepted"]))
+    ok = tuple(a & due for a in accepted)
+    nominal = params.nominal
+    if nominal.angles.shape[-1] == 3:
+        fix, valid = _triangulate3(last, ok, nominal, pipe.radius, c["fix"], trig, store=store)
+    else:  # the circle fit of more beams stays on arrays
+        fix, valid = triangulate(jnp.stack(last), nominal.angles, nominal.mounts, pipe_radius=pipe.radius,
+                                 previous=jnp.stack(c["fix"]), valid_mask=jnp.stack(ok),
+                                 min_range=nominal.min_range, max_range=nominal.max_range,
+                                 attitude=jnp.stack(attitude))
+        fix = _col(fix)
+    valid = valid & due
+    fix = tuple(jnp.where(valid, fix[k] - _at(params.bias_correction, k), c["fix"][k]) for k in range(2))
+    fix = store(fix)
+
+    sliding, mean, cov = c["sliding"], c["mean"], c["cov"]
+    if params.estimator == "sliding":
+        sliding, est = sliding_step(params.sliding, sliding, jnp.stack(fix), valid)
+        if params.sonar_every > 1:
+            sliding = jax.tree.map(lambda new, old: jnp.where(due, new, old), sliding, c["sliding"])
+            est = jnp.where(due, est, jnp.stack(c["estimate"]))
+        estimate = _col(est)
+    elif params.estimator == "kalman":
+        accel = store(_body_to_earth(trig, *imu_acc)[1:3])
+        mean, cov, estimate = _kalman_components(params.kalman, mean, cov, fix, accel, valid)
+    else:
+        estimate = fix
+    dtype = c["nu_prev"][0].dtype
+    measurement = jnp.stack([surge.astype(dtype), estimate[0], estimate[1], attitude[1], attitude[2]])
+    new = dict(c, drift=drift, window=window, last=last, accepted=accepted, sliding=sliding, mean=mean, cov=cov,
+               attitude=att_state, fix=fix, estimate=estimate, nu_prev=nu, tick=c["tick"] + 1)
+    return new, (measurement.astype(dtype), valid)

@@ -20,7 +20,8 @@ from .controller import Controller, controller_init, controller_step, make_contr
 from .dynamics import PlantInput, plant_constants
 from .pid import Gains, check_filter
 from .plant import near_wall, pipe_substeps, plant_init
-from .sensors import Sensors, draw_noise, perfect_measurement, sensors_init, sensors_step
+from .sensors import (Sensors, draw_noise, perfect_measurement, sensors_init, sensors_step, sensors_step_components,
+                      split_noise, unpack_state)
 from .sonar import Pipe, make_pipe, wall_clearance
 from .vehicle import Vehicle
 from .wall import check_reach, contact_angle, wall_constants
@@ -214,7 +215,7 @@ def trace_count() -> int:
 def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
             vectorised: bool = False, gradient_window: int | None = None, skip_far: bool = False,
             batch_axis: str | tuple | None = None, flat_carry: bool = False,
-            checkpoint_ticks: bool = False) -> Trajectory:
+            checkpoint_ticks: bool = False, _sensor_arrays: bool = False) -> Trajectory:
     """Un-jitted closed loop (compose it inside your own jit / vmap / grad).
 
     ``vectorised=True`` selects the plant layout made for ``jax.vmap`` over many
@@ -253,9 +254,14 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
     intermediates (its plant substeps included) on the way back.  The same
     arithmetic (values and derivatives agree to float rounding: XLA fuses the
     rematerialised program differently); only reverse mode's cost moves.
+
+    With ``vectorised`` the sensor chain runs on its batched layout too
+    (:func:`jaxauv.sensors.sensors_step_components`, the same numbers);
+    ``_sensor_arrays`` keeps it on the per-vehicle arrays (for the benchmark's side-by-side figure).
     """
     _TRACES["rollout"] += 1
     sensors = scenario.sensors
+    sensor_components = vectorised and not _sensor_arrays
     if sensors is not None and key is None:
         key = run_key(scenario)  # the scenario's own seed; an explicit key wins
     params = controller_for(vehicle, gains, scenario)
@@ -280,6 +286,8 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
         sp, noise, _, current = xs
         if sensors is None:
             meas, fix_valid = perfect_measurement(plant), jnp.ones((), bool)
+        elif sensor_components:
+            sens, (meas, fix_valid) = sensors_step_components(sensors, sens, (plant, pipe), noise)
         else:
             sens, (meas, info) = sensors_step(sensors, sens, (plant, pipe), noise=noise)
             fix_valid = info.fix_valid
@@ -309,6 +317,8 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
         k0, k_run = jax.random.split(key)
         sens0 = sensors_init(sensors, plant0, pipe, k0)
         keys = draw_noise(sensors, k_run, (scenario.ticks,), dtype)  # one draw for the whole run
+        if sensor_components:  # state and noise as per-component scalars (the batched layout)
+            sens0, keys = unpack_state(sens0), split_noise(keys)
         meas0 = perfect_measurement(plant0)  # the first estimate is the declared start
     ctrl0 = controller_init(params, meas0)
     carry0 = (plant0, ctrl0, sens0)

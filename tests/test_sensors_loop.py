@@ -1,5 +1,8 @@
 """The sensor chain in the closed loop: explicit keys, finite and off the wall, batches of keys."""
 
+import os
+import sys
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -133,3 +136,88 @@ def test_unrolled_threefry_gives_jax_random_bits():
     ref = jax.jit(jax.vmap(lambda k: jax.random.bits(k, (60, 10), jnp.uint32)))(keys)
     np.testing.assert_array_equal(np.asarray(ours), np.asarray(ref))
     assert len(np.unique(np.asarray(ours))) > 9000  # not a constant: distinct words across keys and counters
+
+
+
+def _chain_runs(params, ticks, batch, components):
+    """The chain alone over a synthetic trajectory (weaving, rolling, yawing), one compiled vmapped scan."""
+    from jaxauv.dynamics import PlantState
+    from jaxauv.sensors import (draw_noise, pack_state, sensors_init, sensors_step, sensors_step_components,
+                                split_noise, unpack_state)
+    from jaxauv.sonar import make_pipe
+    pipe = make_pipe(0.8)
+
+    def plant_at(i, phase):
+        t = i.astype(jnp.float32) * 0.1
+        eta = jnp.stack([0.05 * t, 0.1 * jnp.sin(0.3 * t + phase), 0.08 * jnp.cos(0.2 * t), 0.05 * jnp.sin(t),
+                         0.1 * jnp.sin(0.1 * t), 3.0 * jnp.sin(0.05 * t + phase)])
+        nu = jnp.stack([0.05 + 0 * t, 0.03 * jnp.cos(0.3 * t + phase), -0.016 * jnp.sin(0.2 * t),
+                        0.05 * jnp.cos(t), 0.01 * jnp.cos(0.1 * t), 0.15 * jnp.cos(0.05 * t + phase)])
+        return PlantState(eta=eta, nu=nu, flows=jnp.zeros(7))
+
+    def one(key, phase):
+        s0 = sensors_init(params, plant_at(jnp.zeros((), jnp.int32), phase), pipe, key)
+        noise = draw_noise(params, key, (ticks,))
+        if components:
+            def body(c, x):
+                return sensors_step_components(params, c, (plant_at(x[0], phase), pipe), x[1])
+            c, out = jax.lax.scan(body, unpack_state(s0), (jnp.arange(ticks), split_noise(noise)))
+            return pack_state(c), out
+
+        def body(s, x):
+            s, (m, info) = sensors_step(params, s, (plant_at(x[0], phase), pipe), noise=x[1])
+            return s, (m, info.fix_valid)
+        return jax.lax.scan(body, s0, (jnp.arange(ticks), noise))
+
+    keys = jax.random.split(jax.random.key(11), batch)
+    return jax.jit(jax.vmap(one))(keys, jnp.linspace(0.0, 3.0, batch))
+
+
+# one chain (two compiles per chain): the Kalman filter, the attitude filter, sonars every second tick
+LAYOUT_OPTIONS = [dict(spike=0.05, dropout=0.05, sonar_every=2)]
+
+
+def _compare_layouts():
+    """Both layouts of each LAYOUT_OPTIONS chain; per option: fix rate, whether the Hampel filter rejected,
+    the state leaves and outputs that differ, and whether pack_state(unpack_state(s)) is s."""
+    from jaxauv.sensors import pack_state, unpack_state
+    report = []
+    for options in LAYOUT_OPTIONS:
+        params = make_sensors(**options)
+        (s_ref, out_ref), (s_new, out_new) = (_chain_runs(params, 80, 8, c) for c in (False, True))
+        leaves = [(np.asarray(a), np.asarray(b)) for a, b in
+                  zip(jax.tree.leaves((s_ref, out_ref)), jax.tree.leaves((s_new, out_new)))]
+        one = jax.tree.map(lambda x: x[0], s_ref)
+        back = pack_state(unpack_state(one))
+        report.append(dict(
+            fix_rate=float(jnp.mean(out_ref[1])), rejected=not bool(jnp.all(s_ref.hampel.accepted)),
+            differ=[i for i, (a, b) in enumerate(leaves) if not np.array_equal(a, b)],
+            max_diff=max(float(np.max(np.abs(a.astype(float) - b.astype(float)))) for a, b in leaves),
+            round_trip=jax.tree.structure(back) == jax.tree.structure(one) and all(
+                np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(back)))))
+    return report
+
+
+def test_batched_chain_layout_equals_the_arrays_to_the_bit():
+    """sensors_step_components (per-component scalars: what the batched rollout runs) against sensors_step,
+    vmapped: every state leaf and output equal to the bit, over spikes, dropouts and lost fixes.  Run without
+    fused multiply-adds (AVX has none, and XLA reads the flag at start, so in a fresh interpreter): XLA
+    forms them where a fusion's boundaries allow, and those differ between the layouts; the arithmetic
+    itself is the same.  In this process, with them, the outputs agree to float32 rounding."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+    env = dict(os.environ, XLA_FLAGS="--xla_cpu_max_isa=AVX", PYTHONPATH=str(Path(__file__).parents[1]))
+    r = subprocess.run([sys.executable, __file__, "--compare-layouts"], env=env, capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    for options, rep in zip(LAYOUT_OPTIONS, json.loads(r.stdout.splitlines()[-1])):
+        assert 0.2 < rep["fix_rate"] < 0.95 and rep["rejected"], (options, rep)  # every path ran
+        assert rep["differ"] == [] and rep["max_diff"] == 0.0, (options, rep)
+        assert rep["round_trip"], options
+
+
+if __name__ == "__main__" and sys.argv[1:] == ["--compare-layouts"]:
+    import json
+    print(json.dumps(_compare_layouts()))
