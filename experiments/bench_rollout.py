@@ -233,19 +233,21 @@ def bench_levers(vehicle, gains, scenario, batch, rounds, devices, levers):
             r = bench_batched(vehicle, gains, sc, b, 1, devices=devices, compiler_options=opts,
                               sensors=lever.startswith("sensors"), sensor_arrays=lever == "sensors-arrays")
         calls[lever] = r["call"]
-        info[lever] = dict(batch=b, compile_s=r["compile_s"], times=[])
+        info[lever] = dict(batch=b, compile_s=r["compile_s"], times=[], cpu_times=[])
     finals = {}
     for _ in range(rounds):
         for lever, call in calls.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             out = call()
             info[lever]["times"].append(time.perf_counter() - t0)
+            info[lever]["cpu_times"].append(time.process_time() - c0)  # steadier than wall time on a shared machine
             finals[lever] = np.asarray(out.eta[:, -1, :])
     steps = scenario.ticks * scenario.substeps
     ref = finals[levers[0]]
     for lever in levers:
         e = info[lever]
         e["median_s"] = float(np.median(e["times"]))
+        e["median_cpu_s"] = float(np.median(e["cpu_times"]))
         e["steps_per_s"] = e["batch"] * steps / e["median_s"]
         e["ratio_to_first"] = e["steps_per_s"] / (info[levers[0]]["batch"] * steps / info[levers[0]]["median_s"])
         if e["batch"] == info[levers[0]]["batch"]:

@@ -705,7 +705,9 @@ def sensors_step_components(params: Sensors, c: dict, inputs: tuple[PlantState, 
                                  min_range=nominal.min_range, max_range=nominal.max_range,
                                  attitude=jnp.stack(attitude))
         fix = _col(fix)
-    valid = valid & due
+    # the flag stored too (as a float: materialise stores floats), or each of the filter's entries
+    # recomputes the beams' and the triangle's tests
+    valid = store(jnp.where(valid & due, 1.0, 0.0).astype(last[0].dtype)) > 0
     fix = tuple(jnp.where(valid, fix[k] - _at(params.bias_correction, k), c["fix"][k]) for k in range(2))
     fix = store(fix)
 
