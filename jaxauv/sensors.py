@@ -501,6 +501,42 @@ def split_noise(noise: SensorNoise) -> dict:
                 uniforms=tuple(noise.uniforms[..., i] for i in range(b)))
 
 
+def inline_noise(params: Sensors, key, ticks: int) -> bool:
+    """Whether :func:`tick_noise` gives the rollout's noise: under jax's default key and hash settings
+    (those :func:`_random_bits` reproduces), else the rollout draws it whole with :func:`draw_noise`."""
+    n = params.sonars.angles.shape[0]
+    words = ticks * ((12 + 2 * n + 1 + 1) // 2)
+    return (bool(jax.config.jax_threefry_partitionable) and words < 2**32
+            and str(jax.random.key_impl(key)) == "threefry2x32")
+
+
+def tick_noise(params: Sensors, key, tick, dtype, store=lambda t: t) -> dict:
+    """Tick ``tick``'s noise as per-component scalars: ``split_noise(draw_noise(params, key, (ticks,)))``
+    at that tick, to the bit, for any ``ticks`` (where :func:`inline_noise`).
+
+    The hash is counter-based: word j of tick t is the hash of t * words + j, so each tick hashes
+    its own words where they are used, and a batched rollout neither stores a (ticks, batch, 19)
+    array of noise nor transposes it into per-component sequences; that storing and transposing cost
+    more than the rest of the chain.  ``store`` keeps the uniforms, read by several kernels, computed once.
+    """
+    b = params.sonars.angles.shape[0]
+    n_normal = 12 + b + 1
+    n = n_normal + b
+    n_words = (n + 1) // 2
+    k = jax.random.key_data(key)
+    count0 = jnp.asarray(tick).astype(jnp.uint32) * np.uint32(n_words)
+    words = []
+    for j in range(n_words):
+        count = count0 + np.uint32(j)
+        hi, lo = _threefry2x32(k[0], k[1], jnp.zeros_like(count), count)
+        words.append(hi ^ lo)
+    halves = [w >> UNIFORM_BITS for w in words] + [w & ((1 << UNIFORM_BITS) - 1) for w in words]
+    u = [(h.astype(dtype) + 0.5) * (1.0 / (1 << UNIFORM_BITS)) for h in halves[:n]]
+    z = [_normals(x) for x in u[:n_normal]]
+    return dict(imu=tuple(tuple(z[3 * r + i] for i in range(3)) for r in range(4)), normals=tuple(z[12:]),
+                uniforms=tuple(store(u[n_normal:])))
+
+
 def _imu_components(p: IMU, c: dict, attitude, rates, accel, n):
     """:func:`jaxauv.imu.imu_step_with_noise` on components: (drift, (attitude, rates, accel))."""
     dt = jnp.result_type(attitude[0], p.attitude_noise)

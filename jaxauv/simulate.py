@@ -15,13 +15,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._util import as_float, batch_options_key, check_field, concrete_or_none
+from ._util import as_float, batch_options_key, check_field, concrete_or_none, materialise
 from .controller import Controller, controller_init, controller_step, make_controller
 from .dynamics import PlantInput, plant_constants
 from .pid import Gains, check_filter
 from .plant import near_wall, pipe_substeps, plant_init
 from .sensors import (Sensors, draw_noise, perfect_measurement, sensors_init, sensors_step, sensors_step_components,
-                      split_noise, unpack_state)
+                      inline_noise, split_noise, tick_noise, unpack_state)
 from .sonar import Pipe, make_pipe, wall_clearance
 from .vehicle import Vehicle
 from .wall import check_reach, contact_angle, wall_constants
@@ -287,6 +287,8 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
         if sensors is None:
             meas, fix_valid = perfect_measurement(plant), jnp.ones((), bool)
         elif sensor_components:
+            if inline:  # this tick's noise hashed here (the same numbers as the whole draw)
+                noise = tick_noise(sensors, k_run, xs[2], dtype, lambda t: materialise(t, plant.eta[1]))
             sens, (meas, fix_valid) = sensors_step_components(sensors, sens, (plant, pipe), noise)
         else:
             sens, (meas, info) = sensors_step(sensors, sens, (plant, pipe), noise=noise)
@@ -316,9 +318,14 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
     else:
         k0, k_run = jax.random.split(key)
         sens0 = sensors_init(sensors, plant0, pipe, k0)
-        keys = draw_noise(sensors, k_run, (scenario.ticks,), dtype)  # one draw for the whole run
+        inline = sensor_components and inline_noise(sensors, k_run, scenario.ticks)
+        if inline:
+            keys = jnp.zeros((scenario.ticks,), jnp.int32)
+        else:
+            keys = draw_noise(sensors, k_run, (scenario.ticks,), dtype)  # one draw for the whole run
         if sensor_components:  # state and noise as per-component scalars (the batched layout)
-            sens0, keys = unpack_state(sens0), split_noise(keys)
+            sens0 = unpack_state(sens0)
+            keys = keys if inline else split_noise(keys)
         meas0 = perfect_measurement(plant0)  # the first estimate is the declared start
     ctrl0 = controller_init(params, meas0)
     carry0 = (plant0, ctrl0, sens0)

@@ -218,6 +218,21 @@ def test_batched_chain_layout_equals_the_arrays_to_the_bit():
         assert rep["round_trip"], options
 
 
+def test_tick_noise_is_the_whole_draw_at_that_tick():
+    """What the batched rollout hashes inside its time loop equals the whole rollout's draw, to the bit."""
+    from jaxauv.sensors import draw_noise, inline_noise, split_noise, tick_noise
+    params, ticks = make_sensors(), 37
+    keys = jax.random.split(jax.random.key(3), 4)
+    assert inline_noise(params, keys[0], ticks)
+    whole = jax.jit(jax.vmap(lambda k: split_noise(draw_noise(params, k, (ticks,), jnp.float32))))(keys)
+    per_tick = jax.jit(jax.vmap(lambda k: jax.vmap(lambda t: tick_noise(params, k, t, jnp.float32))(
+        jnp.arange(ticks))))(keys)
+    assert jax.tree.structure(whole) == jax.tree.structure(per_tick)
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(per_tick)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert len(jax.tree.leaves(whole)) == 12 + 4 + 3 and float(jnp.std(whole["imu"][0][0])) > 0.5
+
+
 if __name__ == "__main__" and sys.argv[1:] == ["--compare-layouts"]:
     import json
     print(json.dumps(_compare_layouts()))
