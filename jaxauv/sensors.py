@@ -36,13 +36,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._util import as_float, check_field, materialise, safe_sqrt, sincos, wrap_angle
+from ._util import as_float, check_field, materialise, sincos, wrap_angle
 from .dynamics import PlantState, _body_to_earth, _trig
 from .filters import (MAD_TO_SIGMA, AttitudeFilter, Hampel, HampelState, KalmanFusion, KalmanState, SlidingAverage,
                       SlidingState, accel_to_pipe, attitude_filter_init, attitude_filter_step, attitude_gain,
                       hampel_init, hampel_step, kalman_init, kalman_step, median_network, sliding_init, sliding_step)
 from .imu import IMU, IMUReading, IMUState, IMUTruth, imu_init, imu_step_with_noise, paper_imu
-from .sonar import _PARALLEL_SIN2, Pipe, SonarArray, paper_sonars, triangulate, wall_distances
+from .sonar import Pipe, SonarArray, beam_range, paper_sonars, triangulate, wall_distances
 
 ESTIMATORS = ("kalman", "sliding", "raw")
 
@@ -566,19 +566,7 @@ def _ranges_components(params: Sensors, pipe: Pipe, eta, trig, noise: dict):
         _, py, pz = _body_to_earth(trig, m[b, 0], m[b, 1], m[b, 2])
         py, pz = py + eta[1], pz + eta[2]
         _, dy, dz = _body_to_earth(trig, 0.0, c_dir[b], -s_dir[b])
-        a = dy * dy + dz * dz
-        h = py * dy + pz * dz
-        cc = py * py + pz * pz - radius2
-        disc = h * h - a * cc
-        s = safe_sqrt(disc)
-        hit = (a > _PARALLEL_SIN2) & (disc >= 0)
-        near = h < 0
-        a_safe = jnp.where(hit, a, 1.0)
-        den = jnp.where(near | ~hit, 1.0, h + s)
-        den = jnp.where(den == 0, 1.0, den)
-        t = jnp.where(near, (s - h) / a_safe, -cc / den)
-        t = jnp.where(hit & (t >= 0), t, son.max_range)
-        true = jnp.minimum(t, son.max_range)
+        true = beam_range(py, pz, dy, dz, radius2, son.max_range)
         noisy = (true + _at(params.range_noise, b) * noise["normals"][b]) * _at(params.sound_speed_ratio, b)
         noisy = _round_c(noisy, params.range_lsb, b, params.quantise)
         u = noise["uniforms"][b]

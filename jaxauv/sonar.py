@@ -127,9 +127,16 @@ def wall_distances(pipe: Pipe, sonars: SonarArray, eta) -> jax.Array:
     _, py, pz = _body_to_earth(c, m[:, 0], m[:, 1], m[:, 2])
     py, pz = py + eta[1], pz + eta[2]
     _, dy, dz = _body_to_earth(c, 0.0, dir_yz[:, 0], dir_yz[:, 1])
+    return beam_range(py, pz, dy, dz, pipe.radius**2, sonars.max_range)
+
+
+def beam_range(py, pz, dy, dz, radius2, max_range):
+    """Range [m] along the beam from the earth-frame mount offset (py, pz) from the pipe axis, in
+    direction (dy, dz), to the wall y^2 + z^2 = radius2, capped at ``max_range``; elementwise, so the
+    batched sensor chain calls it on one beam's scalars (see :func:`wall_distances`)."""
     a = dy * dy + dz * dz
     h = py * dy + pz * dz
-    c = py * py + pz * pz - pipe.radius**2
+    c = py * py + pz * pz - radius2
     disc = h * h - a * c
     s = safe_sqrt(disc)
     hit = (a > _PARALLEL_SIN2) & (disc >= 0)
@@ -138,8 +145,8 @@ def wall_distances(pipe: Pipe, sonars: SonarArray, eta) -> jax.Array:
     den = jnp.where(near | ~hit, 1.0, h + s)
     den = jnp.where(den == 0, 1.0, den)  # mount on the wall, beam tangent: t = 0 either way
     t = jnp.where(near, (s - h) / a_safe, -c / den)
-    t = jnp.where(hit & (t >= 0), t, sonars.max_range)
-    return jnp.minimum(t, sonars.max_range)
+    t = jnp.where(hit & (t >= 0), t, max_range)
+    return jnp.minimum(t, max_range)
 
 
 def wall_clearance(pipe: Pipe, hull_radius, eta, length=1.15):
