@@ -460,6 +460,22 @@ def test_gradient_worst_case_climbs_and_is_verified_on_the_hard_logic(uninterrup
     # the Monte Carlo worst is the most severe run of the study
     from jaxauv.robustness.worst import severity
     assert wc["monte_carlo"]["wall_severity_m"] == pytest.approx(np.nanmax(severity(study, merged.metrics)))
+    # the verdict against the target (at least as severe with a tenth of the runs), and what it says when missed
+    c = wc["comparison"]
+    mc = wc["monte_carlo"]["wall_severity_m"]
+    assert c["met"] == (g["wall_severity_m"] >= mc and 10 * g["rollouts"] <= wc["monte_carlo"]["runs_total"])
+    assert c["rollout_ratio"] == pytest.approx(g["rollouts"] / wc["monte_carlo"]["runs_total"])
+    # a ratio of severities only means something for a strike (severity > 0: here no run touches the wall)
+    assert c["severity_ratio"] == (pytest.approx(g["wall_severity_m"] / mc) if mc > 0 else None)
+    sev = severity(study, merged.metrics)[np.flatnonzero(merged.have)]
+    assert c["monte_carlo_worst_at_equal_rollouts_m"] == pytest.approx(np.nanmax(sev[:g["rollouts"]]))
+    from jaxauv.robustness.report import _verdict
+    line = _verdict(c)
+    assert line.startswith("target met" if c["met"] else "target missed")
+    if not c["met"]:
+        far = c["farthest_apart"]
+        assert len(far) == 3 and far[0]["fraction_of_range"] >= far[-1]["fraction_of_range"]
+        assert far[0]["input"] in line
     sp = study.spread
     for q, s in sp.slices():  # the projection keeps the search inside the box
         b = q.bounds()

@@ -182,7 +182,26 @@ def format_table(summary: dict) -> str:
             lines.append(f"{label:24s}: wall severity {e['wall_severity_m']:.4g} m (peak contact force "
                          f"{e['peak_contact_force_n']:.4g} N, clearance {e['min_wall_clearance_m']:.4g} m; hard logic) "
                          f"after {e['rollouts']} rollouts")
+        cmp = wc.get("comparison")
+        if cmp:
+            lines.append(_verdict(cmp))
     return "\n".join(lines)
+
+
+def _verdict(cmp: dict) -> str:
+    """One line: the gradient worst case against its target, and if it fell short, where it did not look."""
+    if cmp["met"]:
+        return (f"target met: the gradient worst case is as severe as the Monte Carlo worst with "
+                f"{100 * cmp['rollout_ratio']:.1f} % of its runs")
+    ratio = cmp["severity_ratio"]
+    text = (f"target missed: the gradient worst case reaches {'n/a' if ratio is None else f'{100 * ratio:.0f} %'} of "
+            f"the Monte Carlo worst's severity with {100 * cmp['rollout_ratio']:.1f} % of its runs (the Monte Carlo's "
+            f"worst within as many runs: {cmp['monte_carlo_worst_at_equal_rollouts_m']:.4g} m)")
+    far = cmp.get("farthest_apart")
+    if far:
+        text += ("; the ascent is local, and the Monte Carlo worst lies elsewhere: "
+                 + ", ".join(f"{f['input']} {f['gradient']:.4g} vs {f['monte_carlo']:.4g}" for f in far))
+    return text
 
 
 def write_parquet(path, study: Study, merged: Merged) -> None:

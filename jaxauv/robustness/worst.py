@@ -188,6 +188,10 @@ def gradient_worst_case(study: Study, merged: Merged, *, pool: int | None = 32, 
     cols = study.spread.columns()
     names = study.metric_names
 
+    g_rollouts = int(pool + len(values) * steps + len(cand))
+    comparison = _compare(study, idx, lo, hi, cols, float(hard[j]), g_rollouts, cand[j], mc_sev,
+                          merged.values[mc_worst], int(len(mc_rows)))
+
     def figures(m):
         return {"wall_severity_m": float(severity(study, m[None])[0]),
                 "peak_contact_force_n": float(m[names.index("peak_contact_force_n")]),
@@ -199,7 +203,7 @@ def gradient_worst_case(study: Study, merged: Merged, *, pool: int | None = 32, 
                    f"F_peak/k - min clearance with both extremes smoothed (log-sum-exp, width {temperature} m); "
                    f"end and best points verified on the hard logic"),
         "gradient": {**figures(metrics[j]), "inputs": dict(zip(cols, cand[j].tolist())),
-                     "noise_index": int(cnoise[j]), "rollouts": int(pool + len(values) * steps + len(cand)),
+                     "noise_index": int(cnoise[j]), "rollouts": g_rollouts,
                      "pool": int(pool), "gradient_evaluations": int(len(values) * steps),
                      "hard_checks": int(len(cand)), "search_s_with_compile": round(search_s, 2),
                      "smooth_margin_history_m": history,
@@ -207,4 +211,25 @@ def gradient_worst_case(study: Study, merged: Merged, *, pool: int | None = 32, 
         "monte_carlo": {**figures(merged.metrics[mc_worst]), "run": mc_worst,
                         "rollouts": int(np.searchsorted(mc_rows, mc_worst) + 1), "runs_total": int(len(mc_rows)),
                         "inputs": dict(zip(cols, merged.values[mc_worst].tolist()))},
+        "comparison": comparison,
     }
+
+
+def _compare(study, idx, lo, hi, cols, g_sev, g_rollouts, g_values, mc_sev, mc_values, n_runs) -> dict:
+    """Is the gradient's worst at least as severe as the Monte Carlo's with at most a tenth of its runs?
+    If not, the Monte Carlo's best within the same number of runs, and the continuous inputs on which the
+    two worst points lie farthest apart (as fractions of each input's range): where the search did not go."""
+    mc_worst = float(np.max(mc_sev))
+    out = {"target": "gradient severity >= Monte Carlo worst with <= 1/10 of the Monte Carlo runs",
+           "met": bool(g_sev >= mc_worst and 10 * g_rollouts <= n_runs),
+           "severity_ratio": g_sev / mc_worst if mc_worst > 0 else None,
+           "rollout_ratio": g_rollouts / n_runs,
+           "monte_carlo_worst_at_equal_rollouts_m": float(np.max(mc_sev[:g_rollouts]))}
+    if not out["met"]:
+        width = np.where(hi > lo, hi - lo, 1.0)
+        gap = np.abs(g_values[idx] - mc_values[idx]) / width
+        far = np.argsort(-gap, kind="stable")[:3]
+        out["farthest_apart"] = [{"input": cols[idx[k]], "gradient": float(g_values[idx[k]]),
+                                  "monte_carlo": float(mc_values[idx[k]]), "fraction_of_range": float(gap[k])}
+                                 for k in far]
+    return out
