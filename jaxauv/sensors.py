@@ -244,22 +244,35 @@ def _threefry2x32(k0, k1, x0, x1):
     return x0, x1
 
 
+def _own_hash(key, n_words: int) -> bool:
+    """Whether :func:`_hash_words` gives ``jax.random.bits``' words for ``key``: under jax's default key
+    (threefry2x32) with ``jax_threefry_partitionable`` on (the default), for fewer than 2^32 words."""
+    return (bool(jax.config.jax_threefry_partitionable) and n_words < 2**32
+            and str(jax.random.key_impl(key)) == "threefry2x32")
+
+
+def _hash_words(k, count):
+    """Word ``count`` (uint32) of the stream of key data ``k``: hash(k, (0, count)) folded as hi ^ lo."""
+    hi, lo = _threefry2x32(k[0], k[1], jnp.zeros_like(count), count)
+    return hi ^ lo
+
+
 def _random_bits(key, shape):
     """``jax.random.bits(key, shape, uint32)``, the same bits, through :func:`_threefry2x32`.
 
-    The same numbers only under jax's default key (threefry2x32) with
-    ``jax_threefry_partitionable`` on (the default): there word i of the
-    row-major array is hash(key, (i >> 32, i & 0xffffffff)) folded as
-    hi ^ lo.  Any other setting goes through jax.random itself.
+    The same numbers only where :func:`_own_hash`: there word i of the
+    row-major array is :func:`_hash_words` of i.  Any other setting goes
+    through jax.random itself.
     """
     n = int(np.prod(shape))
-    if (not jax.config.jax_threefry_partitionable or n >= 2**32
-            or str(jax.random.key_impl(key)) != "threefry2x32"):
+    if not _own_hash(key, n):
         return jax.random.bits(key, shape, jnp.uint32)
-    k = jax.random.key_data(key)
-    count = jax.lax.iota(jnp.uint32, n).reshape(shape)
-    hi, lo = _threefry2x32(k[0], k[1], jnp.zeros_like(count), count)
-    return hi ^ lo
+    return _hash_words(jax.random.key_data(key), jax.lax.iota(jnp.uint32, n).reshape(shape))
+
+
+def _to_uniform(halves, dtype):
+    """Uniforms on the open interval (0, 1) from 16-bit integers (half words)."""
+    return (halves.astype(dtype) + 0.5) * (1.0 / (1 << UNIFORM_BITS))
 
 
 def _uniforms(key, shape, n, dtype):
@@ -272,12 +285,20 @@ def _uniforms(key, shape, n, dtype):
     """
     words = _random_bits(key, shape + ((n + 1) // 2,))
     halves = jnp.concatenate([words >> UNIFORM_BITS, words & ((1 << UNIFORM_BITS) - 1)], axis=-1)[..., :n]
-    return (halves.astype(dtype) + 0.5) * (1.0 / (1 << UNIFORM_BITS))
+    return _to_uniform(halves, dtype)
 
 
 def _normals(u):
     """Standard normals from (0, 1) uniforms by the inverse CDF (what jax.random.normal does)."""
     return np.sqrt(2.0).astype(u.dtype) * jax.lax.erf_inv(2.0 * u - 1.0)
+
+
+def _noise_sizes(params: Sensors) -> tuple[int, int]:
+    """How many numbers a tick draws: (normals, all).  12 IMU normals (attitude, rate, acceleration,
+    drift), one per sonar range and the surge speed's; then one uniform per sonar."""
+    b = params.sonars.angles.shape[0]
+    n_normal = 12 + b + 1
+    return n_normal, n_normal + b
 
 
 def draw_noise(params: Sensors, key, shape=(), dtype=None) -> SensorNoise:
@@ -288,9 +309,8 @@ def draw_noise(params: Sensors, key, shape=(), dtype=None) -> SensorNoise:
     cheap in large batches: the PRNG was most of its cost.
     """
     dtype = params.range_noise.dtype if dtype is None else dtype
-    b = params.sonars.angles.shape[0]
-    n_normal = 12 + b + 1
-    u = _uniforms(key, shape, n_normal + b, dtype)
+    n_normal, n = _noise_sizes(params)
+    u = _uniforms(key, shape, n, dtype)
     z = _normals(u[..., :n_normal])
     return SensorNoise(imu=z[..., :12].reshape(shape + (4, 3)), normals=z[..., 12:], uniforms=u[..., n_normal:])
 
@@ -504,10 +524,7 @@ def split_noise(noise: SensorNoise) -> dict:
 def inline_noise(params: Sensors, key, ticks: int) -> bool:
     """Whether :func:`tick_noise` gives the rollout's noise: under jax's default key and hash settings
     (those :func:`_random_bits` reproduces), else the rollout draws it whole with :func:`draw_noise`."""
-    n = params.sonars.angles.shape[0]
-    words = ticks * ((12 + 2 * n + 1 + 1) // 2)
-    return (bool(jax.config.jax_threefry_partitionable) and words < 2**32
-            and str(jax.random.key_impl(key)) == "threefry2x32")
+    return _own_hash(key, ticks * ((_noise_sizes(params)[1] + 1) // 2))
 
 
 def tick_noise(params: Sensors, key, tick, dtype, store=lambda t: t) -> dict:
@@ -519,19 +536,13 @@ def tick_noise(params: Sensors, key, tick, dtype, store=lambda t: t) -> dict:
     array of noise nor transposes it into per-component sequences; that storing and transposing cost
     more than the rest of the chain.  ``store`` keeps the uniforms, read by several kernels, computed once.
     """
-    b = params.sonars.angles.shape[0]
-    n_normal = 12 + b + 1
-    n = n_normal + b
+    n_normal, n = _noise_sizes(params)
     n_words = (n + 1) // 2
     k = jax.random.key_data(key)
     count0 = jnp.asarray(tick).astype(jnp.uint32) * np.uint32(n_words)
-    words = []
-    for j in range(n_words):
-        count = count0 + np.uint32(j)
-        hi, lo = _threefry2x32(k[0], k[1], jnp.zeros_like(count), count)
-        words.append(hi ^ lo)
+    words = [_hash_words(k, count0 + np.uint32(j)) for j in range(n_words)]
     halves = [w >> UNIFORM_BITS for w in words] + [w & ((1 << UNIFORM_BITS) - 1) for w in words]
-    u = [(h.astype(dtype) + 0.5) * (1.0 / (1 << UNIFORM_BITS)) for h in halves[:n]]
+    u = [_to_uniform(h, dtype) for h in halves[:n]]
     z = [_normals(x) for x in u[:n_normal]]
     return dict(imu=tuple(tuple(z[3 * r + i] for i in range(3)) for r in range(4)), normals=tuple(z[12:]),
                 uniforms=tuple(store(u[n_normal:])))
@@ -705,13 +716,10 @@ def sensors_step_components(params: Sensors, c: dict, inputs: tuple[PlantState, 
     # host side
     att = [imu_att[i] + c["attitude0"][i] for i in range(3)]
     attitude = (att[0], att[1], wrap_angle(att[2]))
-    if params.attitude_filter is None:
-        att_state = c["attitude"]
-    else:
-        att_state = attitude = _attitude_components(params.attitude_filter, c["attitude"], attitude, imu_rates)
-    attitude = store(attitude)
     if params.attitude_filter is not None:
-        att_state = attitude
+        attitude = _attitude_components(params.attitude_filter, c["attitude"], attitude, imu_rates)
+    attitude = store(attitude)
+    att_state = c["attitude"] if params.attitude_filter is None else attitude
     trig = store(_trig(*attitude))
 
     due = True if params.sonar_every == 1 else (c["tick"] % params.sonar_every) == 0
