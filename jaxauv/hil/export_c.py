@@ -29,6 +29,8 @@ import os
 
 import numpy as np
 
+from .messages import MAX_COMMAND_TAU_S
+
 MAGIC = 0x5647584A  # "JXGV"
 VERSION = 2  # 2: the command low-pass (command_filter, command_tau) in the header
 MIN_TICKS = 2000
@@ -80,9 +82,9 @@ def check_supported(scenario):
                          f"{scenario.logic!r}")
     if scenario.command_filter is not None:
         taus = np.broadcast_to(np.asarray(scenario.command_filter, np.float64), (5,))
-        if not np.all(np.isfinite(taus) & (taus >= 0) & (taus <= 60.0)):
+        if not np.all(np.isfinite(taus) & (taus >= 0) & (taus <= MAX_COMMAND_TAU_S)):
             raise ValueError(f"[controller] command_filter_s: the firmware takes finite time constants in "
-                             f"[0, 60] s, got {taus}")
+                             f"[0, {MAX_COMMAND_TAU_S:g}] s, got {taus}")
     s = scenario.sensors
     if s is None:
         raise ValueError("[sensors] enabled: the firmware estimates from raw readings; a scenario with perfect "
