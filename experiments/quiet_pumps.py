@@ -42,7 +42,8 @@ from jaxauv.tune import make_batch, pump_activity, verify
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from tune_targets import command_filter_arg, load  # noqa: E402  (one definition of the filter option)
+# one definition of the filter option
+from tune_targets import command_filter_arg, load, set_command_filter  # noqa: E402
 
 
 def table4_cases(spec, band_pct=5.0):
@@ -56,8 +57,7 @@ def with_sensors(cases, *, kalman_q=None, attitude_gain=None, actuation=None, co
         if actuation is not None:
             scen = dataclasses.replace(scen, actuation=actuation)
         if command_filter is not None:
-            scen = dataclasses.replace(scen, command_filter=jnp.broadcast_to(
-                jnp.asarray(command_filter, scen.dt.dtype), (5,)))
+            scen = set_command_filter(scen, command_filter)
         s = scen.sensors
         if s is None:
             out.append((name, scen, targ))

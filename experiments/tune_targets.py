@@ -48,14 +48,17 @@ def command_filter_arg(text: str):
     return taus[0] if len(taus) == 1 else tuple(taus)
 
 
+def set_command_filter(scen, tau):
+    """``scen`` with the command low-pass ``tau`` [s] (one, or five in axis order)."""
+    return dataclasses.replace(scen, command_filter=jnp.broadcast_to(jnp.asarray(tau, scen.dt.dtype), (5,)))
+
+
 def with_command_filter(spec, tau):
     """The tuning spec with the command low-pass ``tau`` [s] (None: as the file says) on every scenario."""
     if tau is None:
         return spec
-
-    def put(scen):
-        return dataclasses.replace(scen, command_filter=jnp.broadcast_to(jnp.asarray(tau, scen.dt.dtype), (5,)))
-    return spec._replace(scenario=put(spec.scenario), cases=[(n, put(s), t) for n, s, t in spec.cases])
+    return spec._replace(scenario=set_command_filter(spec.scenario, tau),
+                         cases=[(n, set_command_filter(s, tau), t) for n, s, t in spec.cases])
 
 
 def load(name, command_filter=None):
