@@ -12,6 +12,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._util import as_float, check_field, concrete_or_none, wrap_angle
 from .jets import AXES, axis_flows_squared, mix
@@ -19,6 +20,30 @@ from .pid import Gains, PIDState, check_filter, pid_init, pid_step
 from .vehicle import Vehicle
 
 _YAW = AXES.index("yaw")
+
+RATE_AXES = ("sway", "heave", "pitch", "yaw")
+"""Axes whose measurement has a measured rate (the Kalman velocity, the gyro's Euler rates); surge has none."""
+
+
+def rate_axes(spec) -> tuple[bool, ...]:
+    """The (5,) static mask of ``derivative_from_rate``: None or False (no axis), True (every axis in
+    :data:`RATE_AXES`), a list of axis names, or five bools in AXES order."""
+    if spec is None or spec is False:
+        return (False,) * len(AXES)
+    if spec is True:
+        return tuple(axis in RATE_AXES for axis in AXES)
+    spec = tuple(spec)
+    if len(spec) == len(AXES) and all(isinstance(v, (bool, np.bool_)) for v in spec):
+        mask = tuple(bool(v) for v in spec)
+    elif all(isinstance(v, str) for v in spec):
+        unknown = [v for v in spec if v not in AXES]
+        if unknown:
+            raise ValueError(f"controller.derivative_from_rate: unknown axes {unknown}; axes are {', '.join(AXES)}")
+        mask = tuple(axis in spec for axis in AXES)
+    else:
+        raise ValueError("controller.derivative_from_rate must be true, false, a list of axis names or "
+                         f"{len(AXES)} booleans, got {spec!r}")
+    return mask
 
 
 class Controller(eqx.Module):
@@ -44,6 +69,9 @@ class Controller(eqx.Module):
     form: str = eqx.field(static=True, default="parallel")
     anti_windup: bool = eqx.field(static=True, default=True)
     derivative_on_measurement: bool = eqx.field(static=True, default=True)
+    derivative_from_rate: tuple[bool, ...] = eqx.field(static=True, default=(False,) * len(AXES))
+    """(5,) per axis: take the derivative path from the measured rate passed to ``controller_step``
+    (see :mod:`jaxauv.pid`) instead of differencing the measurement."""
 
     def __check_init__(self):
         if self.logic not in ("hard", "smooth"):
@@ -60,6 +88,20 @@ class Controller(eqx.Module):
         check_field("controller.max_flow", self.max_flow, unit="m^3/s", positive=True)
         if self.command_tau is not None:
             check_field("controller.command_filter_s", self.command_tau, unit="s", nonnegative=True)
+        if len(self.derivative_from_rate) != len(AXES):
+            raise ValueError(f"controller.derivative_from_rate must have {len(AXES)} entries, "
+                             f"got {len(self.derivative_from_rate)}")
+        bad = [a for a, on in zip(AXES, self.derivative_from_rate) if on and a not in RATE_AXES]
+        if bad:
+            raise ValueError(f"controller.derivative_from_rate: {bad} has no measured rate; only {', '.join(RATE_AXES)}")
+        if any(self.derivative_from_rate) and not self.derivative_on_measurement:
+            raise ValueError("controller.derivative_from_rate needs derivative_on_measurement = true "
+                             "(a rate is the measurement's derivative, not the error's)")
+
+    @property
+    def uses_rate(self) -> bool:
+        """Whether ``controller_step`` needs the ``rate`` input."""
+        return any(self.derivative_from_rate)
 
 
 class ControllerState(eqx.Module):
@@ -73,11 +115,12 @@ class ControllerState(eqx.Module):
 
 def make_controller(vehicle: Vehicle, gains: Gains, *, period=0.1, logic="hard", mixer="desaturate", actuation="thrust",
                     smoothing=0.05, output_limit=1.0, form="parallel", anti_windup=True,
-                    derivative_on_measurement=True, command_filter=None) -> Controller:
+                    derivative_on_measurement=True, command_filter=None, derivative_from_rate=None) -> Controller:
     """Assemble a :class:`Controller` for a vehicle (checks N Ts when values are concrete).
 
     ``command_filter`` is the low-pass time constant [s], one for all axes or
-    five in AXES order, or None for no filter.
+    five in AXES order, or None for no filter.  ``derivative_from_rate``: see
+    :func:`rate_axes`.
     """
     p = concrete_or_none(period)
     if p is not None:
@@ -90,42 +133,61 @@ def make_controller(vehicle: Vehicle, gains: Gains, *, period=0.1, logic="hard",
         command_tau=None if command_filter is None else jnp.broadcast_to(as_float(command_filter, dtype), (5,)),
         logic=logic, mixer=mixer, actuation=actuation, form=form,
         anti_windup=anti_windup, derivative_on_measurement=derivative_on_measurement,
+        derivative_from_rate=rate_axes(derivative_from_rate),
     )
 
 
 _ANGULAR = jnp.array([axis == "yaw" for axis in AXES])
 
 
+def _rate_mask(params: Controller):
+    return jnp.array(params.derivative_from_rate) if params.uses_rate else None
+
+
 def controller_init(params: Controller, measurement=None) -> ControllerState:
     """Controller state at rest.  With derivative on measurement and a first
-    ``measurement``, the derivative filter starts there (bumpless start)."""
+    ``measurement``, the derivative filter starts there (bumpless start); an axis that takes its
+    derivative from the rate starts its filtered rate at 0 (at rest)."""
     z = jnp.zeros(len(AXES), params.max_flow.dtype)
     d0 = None
     if params.derivative_on_measurement and measurement is not None:
         m = jnp.asarray(measurement, z.dtype)
         d0 = jnp.where(jnp.isfinite(m), -m, 0.0)
+        if params.uses_rate:
+            d0 = jnp.where(_rate_mask(params), 0.0, d0)
     return ControllerState(pid=pid_init(params.gains, d0), command=z, faults=jnp.zeros((), jnp.int32))
 
 
-def controller_step(params: Controller, state: ControllerState, setpoint, measurement):
+def controller_step(params: Controller, state: ControllerState, setpoint, measurement, rate=None):
     """One control sample.  Returns ``(state, pump_flows)``.
 
     ``setpoint`` and ``measurement`` are (5,) in AXES order: surge [m/s], sway
-    [m], heave [m], pitch [rad], yaw [rad].  The yaw error is wrapped to
-    (-pi, pi].  An axis whose error is non-finite holds: its PID states and
-    its last command are kept.  A non-finite flow becomes zero (pump off).
-    Each such sample is counted in ``faults``; nothing non-finite reaches a
-    pump or the controller state.
+    [m], heave [m], pitch [rad], yaw [rad].  ``rate`` (5,), the measurement's
+    time derivative [unit/s], is read only on the axes of
+    ``params.derivative_from_rate`` (required when there are any; the other
+    entries may be NaN).  The yaw error is wrapped to (-pi, pi].  An axis
+    whose error (or used rate) is non-finite holds: its PID states and its
+    last command are kept.  A non-finite flow becomes zero (pump off).  Each
+    such sample is counted in ``faults``; nothing non-finite reaches a pump
+    or the controller state.
     """
     error = setpoint - measurement
     error = jnp.concatenate([error[:_YAW], wrap_angle(error[_YAW:_YAW + 1]), error[_YAW + 1:]])
     finite = jnp.isfinite(error)
+    mask = _rate_mask(params)
+    if mask is not None:
+        if rate is None:
+            raise ValueError("controller_step: derivative_from_rate is set but no rate was passed")
+        rate = jnp.asarray(rate, error.dtype)
+        finite = finite & (jnp.isfinite(rate) | ~mask)
     safe_error = jnp.where(finite, error, 0.0)
     d_in = jnp.where(finite, -measurement, 0.0) if params.derivative_on_measurement else safe_error
+    if mask is not None:
+        d_in = jnp.where(mask, jnp.where(finite, -rate, 0.0), d_in)
     eps = params.smoothing if params.logic == "smooth" else None
     pid, command = pid_step(params.gains, state.pid, safe_error, d_in, params.period, params.output_limit,
                             form=params.form, anti_windup=params.anti_windup, smooth_eps=eps,
-                            angular=_ANGULAR)
+                            angular=_ANGULAR, rate_mask=mask)
     if params.command_tau is not None:
         # the low-pass's state is the last command; a = 1 at tau = 0 gives 1 * u + 0 * c = u exactly
         a = params.period / (params.command_tau + params.period)
@@ -146,24 +208,29 @@ def controller_step(params: Controller, state: ControllerState, setpoint, measur
 def compile_controller(params: Controller, state: ControllerState | None = None):
     """``controller_step`` with ``params`` baked in, compiled ahead of time for low-latency calls.
 
-    Returns ``step(state, setpoint, measurement) -> (state, pump_flows)``, the
-    same function as :func:`controller_step` (tested equal), for a host loop
+    Returns ``step(state, setpoint, measurement, rate=None) -> (state, pump_flows)``,
+    the same function as :func:`controller_step` (tested equal), for a host loop
     such as the hardware runner, where JAX's per-call dispatch would otherwise
     dominate: the compiled executable takes and returns flat arrays only.
     """
     state = controller_init(params) if state is None else state
     leaves, treedef = jax.tree.flatten(state)
 
-    def flat(setpoint, measurement, *state_leaves):
-        new, flows = controller_step(params, jax.tree.unflatten(treedef, state_leaves), setpoint, measurement)
+    def flat(setpoint, measurement, rate, *state_leaves):
+        new, flows = controller_step(params, jax.tree.unflatten(treedef, state_leaves), setpoint, measurement,
+                                     rate if params.uses_rate else None)
         return (flows, *jax.tree.leaves(new))
 
     dtype = params.max_flow.dtype
     example = jnp.zeros(len(AXES), dtype)
-    compiled = jax.jit(flat).lower(example, example, *leaves).compile()
+    compiled = jax.jit(flat).lower(example, example, example, *leaves).compile()
+    unused = np.full(len(AXES), np.nan, dtype)
 
-    def step(state: ControllerState, setpoint, measurement):
-        flows, *new = compiled(setpoint, measurement, *treedef.flatten_up_to(state))
+    def step(state: ControllerState, setpoint, measurement, rate=None):
+        if rate is None and params.uses_rate:
+            raise ValueError("controller step: derivative_from_rate is set but no rate was passed")
+        flows, *new = compiled(setpoint, measurement, unused if rate is None else rate,
+                               *treedef.flatten_up_to(state))
         return jax.tree.unflatten(treedef, new), flows
 
     return step

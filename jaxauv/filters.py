@@ -415,6 +415,15 @@ def attitude_filter_step(params: AttitudeFilter, state, inputs) -> tuple[jax.Arr
     return est, est
 
 
+def euler_angle_rates(attitude, rates):
+    """(pitch', yaw') [rad/s] from body rates (3,) at an attitude (roll, pitch, ...): the attitude filter's
+    own prediction rates, theta' = q cos(phi) - r sin(phi), psi' = (q sin(phi) + r cos(phi)) / cos(theta)."""
+    (s_phi, _), (c_phi, c_th) = sincos(jnp.stack([attitude[0], attitude[1]]))
+    q, r = rates[1], rates[2]
+    c_th = jnp.where(jnp.abs(c_th) < 1e-3, jnp.where(c_th < 0, -1e-3, 1e-3), c_th)
+    return q * c_phi - r * s_phi, (q * s_phi + r * c_phi) / c_th
+
+
 def accel_to_pipe(attitude, accel_body):
     """(sway, heave) components [m/s^2] of a body-frame acceleration, earth axes (pipe along x)."""
     attitude, a = jnp.asarray(attitude), jnp.asarray(accel_body)

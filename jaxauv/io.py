@@ -48,7 +48,7 @@ _SECTIONS: dict[str, dict[str, object]] = {
                 "kalman_accel_noise_mps2": 0.02},
     "controller": {"logic": "hard", "smoothing": 0.05, "mixer": "desaturate", "actuation": "thrust", "form": "parallel",
                    "anti_windup": True, "derivative_on_measurement": True, "output_limit": 1.0,
-                   "command_filter_s": None},
+                   "command_filter_s": None, "derivative_from_rate": False},
 }
 #: Plausibility bounds [file units], inclusive: a value outside is a typo or a unit slip, refused naming its key.
 #: A small in-pipe AUV: 0.1-1000 kg, 0.1-20 m long, in water (900-1100 kg/m^3), a pipe at most
@@ -334,8 +334,31 @@ def _scenario_and_seed(path, doc: dict):
         form=c["form"], anti_windup=c["anti_windup"],
         derivative_on_measurement=c["derivative_on_measurement"],
         command_filter=_command_filter(path, c["command_filter_s"]),
+        derivative_from_rate=_derivative_from_rate(path, c, sensors),
     )
     return vehicle, scenario, seed
+
+
+def _derivative_from_rate(path, c, sensors):
+    """``[controller] derivative_from_rate``: false (default), true (sway, heave, pitch, yaw), or axis names."""
+    from .controller import RATE_AXES, rate_axes
+
+    where = "[controller] derivative_from_rate"
+    value = c["derivative_from_rate"]
+    if not isinstance(value, (bool, list)) or (isinstance(value, list)
+                                               and not all(isinstance(v, str) for v in value)):
+        raise ConfigError(f"{path}: {where}: expected true, false or a list of axis names, got {value!r}")
+    bad = [v for v in value if v not in RATE_AXES] if isinstance(value, list) else []
+    if bad:
+        raise ConfigError(f"{path}: {where}: {bad} has no measured rate; choose from {', '.join(RATE_AXES)}")
+    mask = rate_axes(value)
+    if any(mask) and not c["derivative_on_measurement"]:
+        raise ConfigError(f"{path}: {where}: needs [controller] derivative_on_measurement = true")
+    lateral = mask[1] or mask[2]
+    if lateral and sensors is not None and sensors.estimator != "kalman":
+        raise ConfigError(f"{path}: {where}: sway and heave rates come from the Kalman velocity; "
+                          f"[sensors] estimator is {sensors.estimator!r}")
+    return mask
 
 
 def _command_filter(path, value):

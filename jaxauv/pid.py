@@ -12,7 +12,16 @@ state ``x_f``::
     x_f[k+1] = x_f[k] + N Ts (e_d[k] - x_f[k])
 
 where ``e_d = e`` (or ``-y`` with derivative on measurement).  The filter is
-stable for 0 < N Ts < 2.  The ideal form multiplies all three paths by P
+stable for 0 < N Ts < 2.
+
+An axis may take its derivative from a measured rate instead (``rate_mask``):
+its input is then rho = -y' (the measurement's own time derivative, e.g. the
+gyro's), the filter state is the filtered rate, and the same pole is kept::
+
+    x_f[k+1] = x_f[k] + N Ts (rho[k] - x_f[k]),   D path = D x_f[k+1]
+
+which for a noise-free signal is the differenced form's steady answer (a ramp
+of slope v gives -D v in both) without differencing the measurement's noise.  The ideal form multiplies all three paths by P
 (``P (1 + I Ts/(z-1) + D N/(...))``).  Output saturation clips u to
 ``[-limit, limit]``; clamping anti-windup freezes the integrator while the
 output is saturated and the error would push it further (Simulink's
@@ -90,7 +99,7 @@ def pid_init(gains: Gains, derivative_input=None) -> PIDState:
 
 
 def pid_step(gains: Gains, state: PIDState, error, derivative_input, period, limit, *,
-             form: str = "parallel", anti_windup: bool = True, smooth_eps=None, angular=None):
+             form: str = "parallel", anti_windup: bool = True, smooth_eps=None, angular=None, rate_mask=None):
     """One sample of the five PIDs.  Returns ``(state, u)``.
 
     ``derivative_input`` is ``error`` normally, or ``-measurement`` for
@@ -98,11 +107,19 @@ def pid_step(gains: Gains, state: PIDState, error, derivative_input, period, lim
     saturation for gradient-based tuning.  ``angular`` (a (5,) bool mask)
     marks axes whose derivative input is an angle: their filter difference is
     wrapped to (-pi, pi], so heading crossing +-pi gives no derivative kick.
+    ``rate_mask`` (a (5,) bool mask, None = no axis) marks axes whose
+    ``derivative_input`` is a rate, -y' [error unit/s]: their D path is D times
+    the filtered rate (module docstring), and nothing of theirs is wrapped.
     """
+    if rate_mask is not None and angular is not None:
+        angular = angular & ~rate_mask
     diff = derivative_input - state.filter
     if angular is not None:
         diff = jnp.where(angular, wrap_angle(diff), diff)
     d_path = gains.D * gains.N * diff
+    if rate_mask is not None:
+        # the same filter update as below, in the same order, so the two agree to the bit
+        d_path = jnp.where(rate_mask, gains.D * (state.filter + gains.N * period * diff), d_path)
     if form == "parallel":
         raw = gains.P * error + state.integrator + d_path
     elif form == "ideal":

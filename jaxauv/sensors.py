@@ -37,9 +37,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._util import as_float, check_field, materialise, sincos, wrap_angle
-from .dynamics import PlantState, _body_to_earth, _trig
+from .dynamics import PlantState, _body_to_earth, _euler_rates, _trig
 from .filters import (MAD_TO_SIGMA, AttitudeFilter, Hampel, HampelState, KalmanFusion, KalmanState, SlidingAverage,
                       SlidingState, accel_to_pipe, attitude_filter_init, attitude_filter_step, attitude_gain,
+                      euler_angle_rates,
                       hampel_init, hampel_step, kalman_init, kalman_step, median_network, sliding_init, sliding_step)
 from .imu import IMU, IMUReading, IMUState, IMUTruth, imu_init, imu_step_with_noise, paper_imu
 from .sonar import Pipe, SonarArray, beam_range, paper_sonars, triangulate, wall_distances
@@ -54,6 +55,16 @@ AXIS_STATE = (("nu", 0), ("eta", 1), ("eta", 2), ("eta", 4), ("eta", 5))
 def perfect_measurement(plant: PlantState):
     """(5,) in AXES order: surge u [m/s], sway y [m], heave z [m], pitch theta, yaw psi [rad]."""
     return jnp.stack([getattr(plant, field)[i] for field, i in AXIS_STATE])
+
+
+def perfect_rate(plant: PlantState):
+    """(5,) true time derivative of :func:`perfect_measurement`, for ``controller_step``'s ``rate``:
+    NaN (surge's acceleration is not a measured rate), y', z' [m/s] and theta', psi' [rad/s]."""
+    eta, nu = plant.eta, plant.nu
+    c = _trig(eta[3], eta[4], eta[5])
+    _, y_dot, z_dot = _body_to_earth(c, nu[0], nu[1], nu[2])
+    _, theta_dot, psi_dot = _euler_rates(c, nu[3], nu[4], nu[5])
+    return jnp.stack([jnp.full_like(y_dot, jnp.nan), y_dot, z_dot, theta_dot, psi_dot])
 
 
 class Sensors(eqx.Module):
@@ -186,6 +197,10 @@ class SensorInfo(eqx.Module):
     """(2,) raw triangulated (sway, heave) before the estimator [m]."""
     fix_valid: jax.Array
     """() whether this tick produced a valid sonar fix."""
+    rate: jax.Array
+    """(5,) the measurement's rates for ``controller_step``: NaN for surge, the Kalman velocity for sway and
+    heave [m/s] (NaN with the other estimators), the gyro's pitch and yaw rates at the estimated attitude
+    [rad/s]."""
 
 
 def sensors_init(params: Sensors, plant0: PlantState, pipe: Pipe, key) -> SensorState:
@@ -417,6 +432,9 @@ def sensors_estimate(params: Sensors, state: SensorState, reading: SensorReading
     fix, valid = _stage(jnp.where(valid, fix - params.bias_correction, state.fix), valid)
 
     sliding, kalman = state.sliding, state.kalman
+    dtype = state.nu_prev.dtype
+    nan = jnp.full((), jnp.nan, dtype)
+    velocity = (nan, nan)
     if params.estimator == "sliding":
         sliding, estimate = sliding_step(params.sliding, state.sliding, fix, valid)
         if params.sonar_every > 1:
@@ -426,13 +444,14 @@ def sensors_estimate(params: Sensors, state: SensorState, reading: SensorReading
         accel = accel_to_pipe(attitude, imu.accel)
         kalman, est = kalman_step(params.kalman, state.kalman, fix, accel, valid)
         estimate = est.position
+        velocity = (est.velocity[0], est.velocity[1])
     else:
         estimate = fix
-    dtype = state.nu_prev.dtype
     measurement = jnp.stack([reading.surge.astype(dtype), estimate[0], estimate[1], attitude[1], attitude[2]])
+    rate = jnp.stack([nan, *velocity, *euler_angle_rates(attitude, imu.rates)]).astype(dtype)
     new = dataclasses.replace(state, hampel=hampel, sliding=sliding, kalman=kalman, attitude=att_state, fix=fix,
                               estimate=estimate, tick=state.tick + 1)
-    return new, (measurement.astype(dtype), SensorInfo(ranges=filtered, fix=fix, fix_valid=valid))
+    return new, (measurement.astype(dtype), SensorInfo(ranges=filtered, fix=fix, fix_valid=valid, rate=rate))
 
 
 def sensors_step(params: Sensors, state: SensorState, inputs: tuple[PlantState, Pipe], key=None, *,

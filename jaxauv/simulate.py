@@ -16,12 +16,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._util import as_float, batch_options_key, check_field, concrete_or_none, materialise
-from .controller import Controller, controller_init, controller_step, make_controller
+from .controller import Controller, controller_init, controller_step, make_controller, rate_axes
 from .dynamics import PlantInput, plant_constants
 from .pid import Gains, check_filter
 from .plant import near_wall, pipe_substeps, plant_init
-from .sensors import (Sensors, draw_noise, perfect_measurement, sensors_init, sensors_step, sensors_step_components,
-                      inline_noise, split_noise, tick_noise, unpack_state)
+from .sensors import (Sensors, draw_noise, inline_noise, perfect_measurement, perfect_rate, sensors_init, sensors_step,
+                      sensors_step_components, split_noise, tick_noise, unpack_state)
 from .sonar import Pipe, make_pipe, wall_clearance
 from .vehicle import Vehicle
 from .wall import check_reach, contact_angle, wall_constants
@@ -62,6 +62,8 @@ class Scenario(eqx.Module):
     form: str = eqx.field(static=True, default="parallel")
     anti_windup: bool = eqx.field(static=True, default=True)
     derivative_on_measurement: bool = eqx.field(static=True, default=True)
+    derivative_from_rate: tuple[bool, ...] = eqx.field(static=True, default=(False,) * 5)
+    """(5,) per axis: the controller's derivative from the measured rate (:func:`jaxauv.controller.rate_axes`)."""
 
     def __check_init__(self):
         check_field("simulation.dt_s", self.dt, unit="s", positive=True)
@@ -88,7 +90,8 @@ def make_scenario(setpoint=(0.0, 0.0, 0.0, 0.0, 0.0), *, current=(0.0, 0.0, 0.0)
                   duration=60.0, dt=0.01, control_period=0.1, logic="hard", mixer="desaturate", actuation="thrust",
                   smoothing=0.05, output_limit=1.0, form="parallel", anti_windup=True,
                   derivative_on_measurement=True, pipe_diameter=0.8, sensors: Sensors | None = None,
-                  command_filter=None, dtype=None, vehicle: Vehicle | None = None) -> Scenario:
+                  command_filter=None, derivative_from_rate=None, dtype=None,
+                  vehicle: Vehicle | None = None) -> Scenario:
     """Build a :class:`Scenario` from SI values; the control period must be a multiple of dt.
 
     The default 0.8 m pipe is the built-in Table IV scenarios': the Table IV
@@ -100,6 +103,8 @@ def make_scenario(setpoint=(0.0, 0.0, 0.0, 0.0, 0.0), *, current=(0.0, 0.0, 0.0)
     (default: the paper's, 1.15 m long, 0.05 m radius) would reach beyond the
     wall there.  ``command_filter`` is the controller's low-pass time
     constant [s] (one, or five in AXES order; None: no filter).
+    ``derivative_from_rate``: the axes whose derivative comes from the
+    measured rate (:func:`jaxauv.controller.rate_axes`; None: none).
     """
     if not (np.isfinite(duration) and duration > 0):
         raise ValueError(f"simulation.duration_s must be finite and > 0, got {duration}")
@@ -120,6 +125,7 @@ def make_scenario(setpoint=(0.0, 0.0, 0.0, 0.0, 0.0), *, current=(0.0, 0.0, 0.0)
         output_limit=f(output_limit), pipe=make_pipe(pipe_diameter), sensors=sensors, ticks=ticks, substeps=substeps, logic=logic, mixer=mixer, actuation=actuation,
         form=form, anti_windup=anti_windup, derivative_on_measurement=derivative_on_measurement,
         command_filter=None if command_filter is None else jnp.broadcast_to(f(command_filter), (5,)),
+        derivative_from_rate=rate_axes(derivative_from_rate),
     )
 
 
@@ -193,6 +199,7 @@ def controller_for(vehicle: Vehicle, gains: Gains, scenario: Scenario) -> Contro
         logic=scenario.logic, mixer=scenario.mixer, actuation=scenario.actuation, smoothing=scenario.smoothing,
         output_limit=scenario.output_limit, form=scenario.form, anti_windup=scenario.anti_windup,
         derivative_on_measurement=scenario.derivative_on_measurement, command_filter=scenario.command_filter,
+        derivative_from_rate=scenario.derivative_from_rate,
     )
 
 
@@ -284,16 +291,21 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
                                   if jnp.issubdtype(x.dtype, jnp.inexact) else x, floats)
         plant, ctrl, sens = carry_layout.unpack(floats, others)
         sp, noise, _, current = xs
+        rate = None
         if sensors is None:
             meas, fix_valid = perfect_measurement(plant), jnp.ones((), bool)
+            rate = perfect_rate(plant) if params.uses_rate else None
         elif sensor_components:
+            if params.uses_rate:
+                raise NotImplementedError("derivative_from_rate in the batched sensor layout")
             if inline:  # this tick's noise hashed here (the same numbers as the whole draw)
                 noise = tick_noise(sensors, k_run, xs[2], dtype, lambda t: materialise(t, plant.eta[1]))
             sens, (meas, fix_valid) = sensors_step_components(sensors, sens, (plant, pipe), noise)
         else:
             sens, (meas, info) = sensors_step(sensors, sens, (plant, pipe), noise=noise)
             fix_valid = info.fix_valid
-        ctrl, flows = controller_step(params, ctrl, sp, meas)
+            rate = info.rate if params.uses_rate else None
+        ctrl, flows = controller_step(params, ctrl, sp, meas, rate)
         delivered = flows if scenario.pump_gain is None else flows * scenario.pump_gain.astype(dtype)
         inputs = PlantInput(flow_command=delivered, current=current)
         if skip_far and wall is not None and batch_axis is not None:

@@ -127,3 +127,38 @@ def test_controller_step_traces_once(vehicle32):
         p2 = jax.tree.map(lambda x: x * (1 + 0.1 * k) if jnp.issubdtype(x.dtype, jnp.floating) else x, p)
         s, _ = step(p2, s, jnp.full(5, 0.1 * k, jnp.float32), jnp.zeros(5, jnp.float32))
     assert len(traces) == 1
+
+
+def test_derivative_from_rate_inputs_and_refusals(vehicle32):
+    from jaxauv.controller import compile_controller, rate_axes
+
+    assert rate_axes(True) == (False, True, True, True, True)
+    assert rate_axes(["yaw"]) == (False, False, False, False, True)
+    with pytest.raises(ValueError, match="surge"):
+        _ctrl(vehicle32, derivative_from_rate=["surge"])
+    with pytest.raises(ValueError, match="derivative_on_measurement"):
+        _ctrl(vehicle32, derivative_from_rate=True, derivative_on_measurement=False)
+    p = _ctrl(vehicle32, derivative_from_rate=["pitch", "yaw"])
+    s0 = controller_init(p, jnp.array([0.0, 0.0, 0.0, 0.1, 0.2]))
+    np.testing.assert_array_equal(np.asarray(s0.pid.filter), [0.0, 0.0, 0.0, 0.0, 0.0])  # bumpless: rates at 0
+    sp = jnp.array([0.0, 0.1, -0.1, 0.17, 0.09])
+    meas = jnp.array([0.01, 0.02, -0.01, 0.05, 0.0])
+    with pytest.raises(ValueError, match="no rate"):
+        controller_step(p, s0, sp, meas)
+    nan = jnp.float32(jnp.nan)
+    rate = jnp.array([nan, nan, nan, 0.01, -0.02])  # the unused entries may be NaN
+    s1, q = controller_step(p, s0, sp, meas, rate)
+    assert int(s1.faults) == 0 and np.all(np.isfinite(np.asarray(q)))
+    # a bad rate on a rate axis holds that axis only, and counts a fault
+    s2, q2 = controller_step(p, s0, sp, meas, rate.at[4].set(nan))
+    assert int(s2.faults) == 1 and np.all(np.isfinite(np.asarray(q2)))
+    np.testing.assert_array_equal(np.asarray(s2.pid.filter)[4], np.asarray(s0.pid.filter)[4])
+    np.testing.assert_array_equal(np.asarray(s2.command)[:4], np.asarray(s1.command)[:4])
+    # the compiled host-loop step is the same function
+    step = compile_controller(p, s0)
+    s3, q3 = step(s0, sp, meas, rate)
+    s4, q4 = jax.jit(lambda s, r: controller_step(p, s, sp, meas, r))(s0, rate)
+    np.testing.assert_array_equal(np.asarray(q3), np.asarray(q4))
+    np.testing.assert_array_equal(np.asarray(s3.pid.filter), np.asarray(s4.pid.filter))
+    with pytest.raises(ValueError, match="no rate"):
+        step(s0, sp, meas)

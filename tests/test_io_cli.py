@@ -56,6 +56,23 @@ def test_command_filter_key_is_one_or_five_time_constants(tmp_path):
     np.testing.assert_allclose(np.asarray(five.command_filter), [0, 0.1, 0.2, 0.3, 0.4], rtol=1e-7)
 
 
+def test_derivative_from_rate_key(tmp_path):
+    _, plain = load_scenario(write(tmp_path, "a.toml", GOOD))
+    _, every = load_scenario(write(tmp_path, "b.toml", GOOD + "derivative_from_rate = true\n"))
+    _, some = load_scenario(write(tmp_path, "c.toml", GOOD + 'derivative_from_rate = ["pitch", "yaw"]\n'))
+    assert plain.derivative_from_rate == (False,) * 5
+    assert every.derivative_from_rate == (False, True, True, True, True)
+    assert some.derivative_from_rate == (False, False, False, True, True)
+    for text, words in (('derivative_from_rate = ["surge"]\n', "no measured rate"),
+                        ("derivative_from_rate = 1\n", "expected true, false"),
+                        ("derivative_from_rate = true\nderivative_on_measurement = false\n",
+                         "derivative_on_measurement"),
+                        ('derivative_from_rate = ["sway"]\n[sensors]\nestimator = "sliding"\n', "Kalman velocity")):
+        with pytest.raises(ConfigError, match=words) as err:
+            load_scenario(write(tmp_path, "bad.toml", GOOD + text))
+        assert "bad.toml: [controller] derivative_from_rate" in str(err.value)
+
+
 def test_vehicle_overrides_take_either_sign(tmp_path):
     v1, _ = load_scenario(write(tmp_path, "a.toml", GOOD.replace('coefficients = "paper"',
                                 'coefficients = "ref18"\nX_uu = 2.0\nZ_ww = -30.0\nmass_kg = 2.6\nL_J_m = 0.25')))

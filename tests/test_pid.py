@@ -73,3 +73,36 @@ def test_gains_reject_bad_values():
         Gains(P=jnp.zeros(5), I=jnp.zeros(5), D=jnp.zeros(5), N=jnp.zeros(5))
     with pytest.raises(ValueError, match="5 entries"):
         Gains(P=jnp.zeros(4), I=jnp.zeros(4), D=jnp.zeros(4), N=jnp.ones(4))
+
+
+def test_rate_derivative_is_the_filtered_rate_and_matches_the_difference_on_a_ramp(x64):
+    # rate form: x_f[k+1] = x_f[k] + N Ts (rho - x_f[k]) from 0, D path D x_f[k+1] = D rho (1 - (1 - N Ts)^(k+1))
+    g = _gains(0.0, 0.0, 2.0, 5.0)
+    mask = jnp.array([False, True, True, True, True])
+    v, ts, n = 0.3, 0.1, 12
+    rate_state, diff_state = pid_init(g), pid_init(g, jnp.zeros(5))
+    rate_u, diff_u = [], []
+    for k in range(n):
+        y = jnp.full(5, v * k * ts)
+        rate_state, u_r = pid_step(g, rate_state, -y, jnp.where(mask, -v, -y), ts, jnp.full(5, 1e9), rate_mask=mask)
+        diff_state, u_d = pid_step(g, diff_state, -y, -y, ts, jnp.full(5, 1e9))
+        rate_u.append(np.asarray(u_r))
+        diff_u.append(np.asarray(u_d))
+    rate_u, diff_u = np.array(rate_u), np.array(diff_u)
+    k = np.arange(n)
+    np.testing.assert_allclose(rate_u[:, 1], -2.0 * v * (1 - 0.5 ** (k + 1)), atol=1e-12)
+    # surge is not a rate axis: its D path is the differenced one, to the bit
+    np.testing.assert_array_equal(rate_u[:, 0], diff_u[:, 0])
+    # on a ramp both forms settle to -D v (the difference form one sample later)
+    np.testing.assert_allclose(rate_u[-1, 1:], -2.0 * v, rtol=1e-3)
+    np.testing.assert_allclose(diff_u[-1, 1:], -2.0 * v, rtol=1e-3)
+
+
+def test_rate_axes_are_never_wrapped(x64):
+    # a yaw rate of 4 rad/s is a rate, not an angle: no wrap to (-pi, pi]
+    g = _gains(0.0, 0.0, 1.0, 9.0)  # N Ts = 0.9
+    angular = jnp.array([False, False, False, False, True])
+    mask = jnp.array([False, True, True, True, True])
+    _, u = pid_step(g, pid_init(g), jnp.zeros(5), jnp.full(5, 4.0), 0.1, jnp.full(5, 1e9), angular=angular,
+                    rate_mask=mask)
+    np.testing.assert_allclose(np.asarray(u)[1:], 0.9 * 4.0, rtol=1e-12)

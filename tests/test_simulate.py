@@ -161,3 +161,20 @@ def test_flat_carry_is_bit_identical_to_the_tree(flat_vs_tree, case):
     assert float(np.max(np.abs(np.asarray(flat.eta[-1, 1:3])))) > 0.003
     if case == "sensors":
         assert not np.array_equal(np.asarray(flat.measurement[:, 1]), np.asarray(flat.eta[:, 1]))
+
+
+def test_perfect_rate_is_the_measurement_derivative(vehicle32, short):
+    # an independent oracle: central differences of the perfect measurement along a moving run
+    from jaxauv.dynamics import PlantState
+    from jaxauv.sensors import perfect_measurement, perfect_rate
+
+    tr = jaxauv.simulate(vehicle32, recommended_gains(), short)
+    states = PlantState(eta=tr.eta, nu=tr.nu, flows=tr.pump_flows)
+    meas = np.asarray(jax.vmap(perfect_measurement)(states), np.float64)
+    rate = np.asarray(jax.vmap(perfect_rate)(states), np.float64)
+    central = (meas[2:] - meas[:-2]) / (2 * float(short.control_period))
+    assert np.all(np.isnan(rate[:, 0]))
+    scale = np.max(np.abs(rate[1:-1, 1:]), axis=0)
+    assert np.all(scale > 1e-3)  # every rate axis moves in this run
+    err = np.max(np.abs(central[:, 1:] - rate[1:-1, 1:]), axis=0)
+    assert np.all(err < 0.05 * scale), (err, scale)
