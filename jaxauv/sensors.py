@@ -686,12 +686,12 @@ def _triangulate3(ranges, ok, nominal: SonarArray, pipe_radius, previous, trig, 
 
 
 def _kalman_components(p: KalmanFusion, mean, cov, z, accel, ok):
-    """:func:`jaxauv.filters.kalman_step` one axis at a time: (mean, cov, filtered position)."""
+    """:func:`jaxauv.filters.kalman_step` one axis at a time: (mean, cov, filtered position, filtered velocity)."""
     dtype = mean[0][0].dtype
     r2 = jnp.broadcast_to(p.measurement_std, (2,)).astype(dtype) ** 2
     q2 = jnp.broadcast_to(p.accel_noise_density, (2,)).astype(dtype) ** 2
     T = p.period.astype(dtype)
-    new_mean, new_cov, position = [], [], []
+    new_mean, new_cov, position, velocity = [], [], [], []
     for i in range(2):
         x0, x1 = mean[i]
         (p00, p01), (p10, p11) = cov[i]
@@ -703,18 +703,22 @@ def _kalman_components(p: KalmanFusion, mean, cov, z, accel, ok):
         u00, u01, u10, u11 = p00 - k0 * p00, p01 - k0 * p01, p10 - k1 * p00, p11 - k1 * p01
         p00, p01, p11 = 0.5 * (u00 + u00), 0.5 * (u01 + u10), 0.5 * (u11 + u11)
         position.append(x0)
+        velocity.append(x1)
         a = accel[i].astype(dtype)
         new_mean.append((x0 + T * x1 + 0.5 * T * T * a, x1 + T * a))
         n00 = p00 + 2.0 * T * p01 + T * T * p11 + q2[i] * T ** 3 / 3.0
         n01 = p01 + T * p11 + q2[i] * T ** 2 / 2.0
         n11 = p11 + q2[i] * T
         new_cov.append(((n00, n01), (n01, n11)))
-    return tuple(new_mean), tuple(new_cov), tuple(position)
+    return tuple(new_mean), tuple(new_cov), tuple(position), tuple(velocity)
 
 
-def sensors_step_components(params: Sensors, c: dict, inputs: tuple[PlantState, Pipe], noise: dict):
+def sensors_step_components(params: Sensors, c: dict, inputs: tuple[PlantState, Pipe], noise: dict, *,
+                            rate: bool = False):
     """:func:`sensors_step` on the batched layout: ``c`` from :func:`unpack_state`, ``noise`` one tick of
-    :func:`split_noise`.  Returns ``(c, (measurement (5,), fix_valid))``, the numbers of sensors_step."""
+    :func:`split_noise`.  Returns ``(c, (measurement (5,), fix_valid))``, the numbers of sensors_step; with
+    ``rate`` ``(c, (measurement, fix_valid, rate (5,)))``, the rate that of ``SensorInfo.rate`` (only then
+    is it computed, so the default program is the one without it)."""
     plant, pipe = inputs
     eta = tuple(plant.eta[i] for i in range(6))
     nu = tuple(plant.nu[i] for i in range(6))
@@ -763,6 +767,9 @@ def sensors_step_components(params: Sensors, c: dict, inputs: tuple[PlantState, 
     fix = store(fix)
 
     sliding, mean, cov = c["sliding"], c["mean"], c["cov"]
+    dtype = c["nu_prev"][0].dtype
+    nan = jnp.full((), jnp.nan, dtype)
+    velocity = (nan, nan)
     if params.estimator == "sliding":
         sliding, est = sliding_step(params.sliding, sliding, jnp.stack(fix), valid)
         if params.sonar_every > 1:
@@ -771,11 +778,17 @@ def sensors_step_components(params: Sensors, c: dict, inputs: tuple[PlantState, 
         estimate = _col(est)
     elif params.estimator == "kalman":
         accel = store(_body_to_earth(trig, *imu_acc)[1:3])
-        mean, cov, estimate = _kalman_components(params.kalman, mean, cov, fix, accel, valid)
+        mean, cov, estimate, velocity = _kalman_components(params.kalman, mean, cov, fix, accel, valid)
     else:
         estimate = fix
-    dtype = c["nu_prev"][0].dtype
     measurement = jnp.stack([surge.astype(dtype), estimate[0], estimate[1], attitude[1], attitude[2]])
     new = dict(c, drift=drift, window=window, last=last, accepted=accepted, sliding=sliding, mean=mean, cov=cov,
                attitude=att_state, fix=fix, estimate=estimate, nu_prev=nu, tick=c["tick"] + 1)
-    return new, (measurement.astype(dtype), valid)
+    if not rate:
+        return new, (measurement.astype(dtype), valid)
+    # filters.euler_angle_rates from the attitude's stored trigonometry (the same sincos, the same clamp)
+    cf, sf, ct, _, _, _ = trig
+    q, r = imu_rates[1], imu_rates[2]
+    ct = jnp.where(jnp.abs(ct) < 1e-3, jnp.where(ct < 0, -1e-3, 1e-3), ct)
+    rates = jnp.stack([nan, *velocity, q * cf - r * sf, (q * sf + r * cf) / ct]).astype(dtype)
+    return new, (measurement.astype(dtype), valid, rates)

@@ -296,11 +296,11 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
             meas, fix_valid = perfect_measurement(plant), jnp.ones((), bool)
             rate = perfect_rate(plant) if params.uses_rate else None
         elif sensor_components:
-            if params.uses_rate:
-                raise NotImplementedError("derivative_from_rate in the batched sensor layout")
             if inline:  # this tick's noise hashed here (the same numbers as the whole draw)
                 noise = tick_noise(sensors, k_run, xs[2], dtype, lambda t: materialise(t, plant.eta[1]))
-            sens, (meas, fix_valid) = sensors_step_components(sensors, sens, (plant, pipe), noise)
+            sens, (meas, fix_valid, *rates) = sensors_step_components(sensors, sens, (plant, pipe), noise,
+                                                                      rate=params.uses_rate)
+            rate = rates[0] if params.uses_rate else None
         else:
             sens, (meas, info) = sensors_step(sensors, sens, (plant, pipe), noise=noise)
             fix_valid = info.fix_valid

@@ -160,13 +160,13 @@ def _chain_runs(params, ticks, batch, components):
         noise = draw_noise(params, key, (ticks,))
         if components:
             def body(c, x):
-                return sensors_step_components(params, c, (plant_at(x[0], phase), pipe), x[1])
+                return sensors_step_components(params, c, (plant_at(x[0], phase), pipe), x[1], rate=True)
             c, out = jax.lax.scan(body, unpack_state(s0), (jnp.arange(ticks), split_noise(noise)))
             return pack_state(c), out
 
         def body(s, x):
             s, (m, info) = sensors_step(params, s, (plant_at(x[0], phase), pipe), noise=x[1])
-            return s, (m, info.fix_valid)
+            return s, (m, info.fix_valid, info.rate)
         return jax.lax.scan(body, s0, (jnp.arange(ticks), noise))
 
     keys = jax.random.split(jax.random.key(11), batch)
@@ -191,8 +191,9 @@ def _compare_layouts():
         back = pack_state(unpack_state(one))
         report.append(dict(
             fix_rate=float(jnp.mean(out_ref[1])), rejected=not bool(jnp.all(s_ref.hampel.accepted)),
-            differ=[i for i, (a, b) in enumerate(leaves) if not np.array_equal(a, b)],
-            max_diff=max(float(np.max(np.abs(a.astype(float) - b.astype(float)))) for a, b in leaves),
+            rate_nan=[bool(np.all(np.isnan(np.asarray(out_ref[2][..., i])))) for i in range(5)],
+            differ=[i for i, (a, b) in enumerate(leaves) if not np.array_equal(a, b, equal_nan=True)],
+            max_diff=max(float(np.nanmax(np.abs(a.astype(float) - b.astype(float)))) for a, b in leaves),
             round_trip=jax.tree.structure(back) == jax.tree.structure(one) and all(
                 np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(back)))))
     return report
@@ -200,7 +201,8 @@ def _compare_layouts():
 
 def test_batched_chain_layout_equals_the_arrays_to_the_bit():
     """sensors_step_components (per-component scalars: what the batched rollout runs) against sensors_step,
-    vmapped: every state leaf and output equal to the bit, over spikes, dropouts and lost fixes.  Run without
+    vmapped: every state leaf and output (the rate for derivative_from_rate included) equal to the bit, over
+    spikes, dropouts and lost fixes.  Run without
     fused multiply-adds (AVX has none, and XLA reads the flag at start, so in a fresh interpreter): XLA
     forms them where a fusion's boundaries allow, and those differ between the layouts; the arithmetic
     itself is the same.  In this process, with them, the outputs agree to float32 rounding."""
@@ -215,6 +217,7 @@ def test_batched_chain_layout_equals_the_arrays_to_the_bit():
     for options, rep in zip(LAYOUT_OPTIONS, json.loads(r.stdout.splitlines()[-1])):
         assert 0.2 < rep["fix_rate"] < 0.95 and rep["rejected"], (options, rep)  # every path ran
         assert rep["differ"] == [] and rep["max_diff"] == 0.0, (options, rep)
+        assert rep["rate_nan"] == [True, False, False, False, False], (options, rep)  # only surge has none
         assert rep["round_trip"], options
 
 

@@ -178,3 +178,21 @@ def test_perfect_rate_is_the_measurement_derivative(vehicle32, short):
     assert np.all(scale > 1e-3)  # every rate axis moves in this run
     err = np.max(np.abs(central[:, 1:] - rate[1:-1, 1:]), axis=0)
     assert np.all(err < 0.05 * scale), (err, scale)
+
+
+def test_rate_form_batched_sensor_layout_equals_single_runs(vehicle32):
+    """derivative_from_rate with the sensors on: simulate_batch (the batched sensor layout, its rate from
+    sensors_step_components) against simulate (the array chain, SensorInfo.rate), same keys (float32: the
+    layouts' fusions differ in the last bit, measured 4e-9 m, 4e-7 command)."""
+    v, g = vehicle32, recommended_gains()
+    sc = jaxauv.make_scenario(SET1, current=[-0.05, 0.0, 0.0], duration=4.0, sensors=jaxauv.make_sensors(),
+                              derivative_from_rate=True)
+    keys = jax.random.split(jax.random.key(5), 2)
+    batch = jaxauv.simulate_batch(v, g, sc, keys=keys, in_axes=(None, None, None))
+    for i in range(2):
+        one = jaxauv.simulate(v, g, sc, key=keys[i])
+        assert int(one.faults) == 0
+        np.testing.assert_allclose(np.asarray(batch.eta[i]), np.asarray(one.eta), rtol=0, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(batch.command[i]), np.asarray(one.command), rtol=0, atol=2e-5)
+    # the two keys' noise reaches the derivative path: their commands differ
+    assert float(np.max(np.abs(np.asarray(batch.command[0] - batch.command[1])))) > 1e-4
