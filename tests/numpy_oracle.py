@@ -11,7 +11,11 @@ Per control tick (period Ts = substeps * dt):
 1. perfect measurement ``y = (u, y, z, theta, psi)``;
 2. five discrete PIDs (parallel or ideal form, forward-Euler integrator and
    derivative filter, output clip to +-limit, clamping anti-windup, optional
-   derivative on measurement, yaw error wrapped to (-pi, pi]);
+   derivative on measurement, yaw error wrapped to (-pi, pi]); on the axes of
+   ``derivative_from_rate`` the filter takes the true rate instead, rho = -y'
+   (y' = (R nu_lin)_y, (R nu_lin)_z, theta' = q cos phi - r sin phi,
+   psi' = (q sin phi + r cos phi) / cos theta), ``x_f += N Ts (rho - x_f)``
+   and the D path is ``D x_f`` after that update (started at 0);
 3. hard jet switching: per axis the sign of the command picks the + or - row
    of the switching table, rows add in Q^2 (thrust) weighted by c^2
    (``actuation="flow"``) or |c| (``actuation="thrust"``); mixer ``clip``
@@ -96,6 +100,7 @@ class OracleParams:
         self.form = scenario.form
         self.anti_windup = bool(scenario.anti_windup)
         self.dom = bool(scenario.derivative_on_measurement)
+        self.rate_axes = tuple(bool(x) for x in scenario.derivative_from_rate)
         # the command low-pass: None is no filter, tau = 0 passes the PID output through
         tau = scenario.command_filter
         self.tau = None if tau is None else np.broadcast_to(_f64(tau), (5,)).copy()
@@ -192,7 +197,16 @@ def _rk4(p: OracleParams, s, q_cmd):
 
 # ----------------------------------------------------------------------------- controller
 
-def _controller(p: OracleParams, xi, xf, c_prev, setpoint, meas):
+def _true_rate(s):
+    """(5,) time derivative of the perfect measurement at plant state ``s`` (surge: NaN, unused)."""
+    phi, theta, psi = s[3:6]
+    v_earth = _rot(phi, theta, psi) @ s[6:9]
+    q, r = s[10], s[11]
+    return np.array([math.nan, v_earth[1], v_earth[2], q * math.cos(phi) - r * math.sin(phi),
+                     (q * math.sin(phi) + r * math.cos(phi)) / math.cos(theta)])
+
+
+def _controller(p: OracleParams, xi, xf, c_prev, setpoint, meas, rate=None):
     """One sample; returns (xi, xf, command u, pump flows, desaturation peak, fault).
 
     ``c_prev`` is the last command, the state of the optional first-order
@@ -207,10 +221,11 @@ def _controller(p: OracleParams, xi, xf, c_prev, setpoint, meas):
     xf_new = xf.copy()
     u = np.zeros(5)
     for a in range(5):
-        diff = d_in[a] - xf[a]
-        if a == 4:  # yaw: the derivative path sees the wrapped difference
+        from_rate = p.rate_axes[a]
+        diff = (-rate[a] if from_rate else d_in[a]) - xf[a]
+        if a == 4 and not from_rate:  # yaw: the derivative path sees the wrapped difference
             diff = math.atan2(math.sin(diff), math.cos(diff))
-        dpath = p.D[a] * p.N[a] * diff
+        dpath = p.D[a] * (xf[a] + p.N[a] * p.Ts * diff) if from_rate else p.D[a] * p.N[a] * diff
         if p.form == "parallel":
             raw = p.P[a] * e[a] + xi[a] + dpath
         else:
@@ -224,7 +239,7 @@ def _controller(p: OracleParams, xi, xf, c_prev, setpoint, meas):
                 inc = 0.0
         xi_new[a] = xi[a] + inc
         xf_new[a] = xf[a] + p.N[a] * p.Ts * diff
-        if a == 4:
+        if a == 4 and not from_rate:
             xf_new[a] = math.atan2(math.sin(xf_new[a]), math.cos(xf_new[a]))
         if p.tau is not None:
             alpha = p.Ts / (p.tau[a] + p.Ts)
@@ -266,11 +281,12 @@ def oracle_rollout(vehicle, gains, scenario) -> dict:
     xi = np.zeros(5)
     meas0 = np.array([s[6], s[1], s[2], s[4], s[5]])
     xf = -meas0 if p.dom else np.zeros(5)  # bumpless start of the derivative on measurement
+    xf = np.where(p.rate_axes, 0.0, xf)  # a filtered rate starts at rest
     faults = 0
     u = np.zeros(5)
     for k in range(n):
         meas = np.array([s[6], s[1], s[2], s[4], s[5]])
-        xi, xf, u, flows, peak, fault = _controller(p, xi, xf, u, p.setpoints[k], meas)
+        xi, xf, u, flows, peak, fault = _controller(p, xi, xf, u, p.setpoints[k], meas, _true_rate(s))
         faults += fault
         out["eta"][k] = s[0:6]
         out["nu"][k] = s[6:12]

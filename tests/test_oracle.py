@@ -85,18 +85,45 @@ def test_rollout_matches_numpy_oracle(vehicle, mixer, actuation):
     assert np.max(np.abs(ref["eta"][:, 2])) > 1e-3 and np.max(np.abs(ref["nu"][:, 0])) > 1e-3
 
 
-def test_rollout_matches_oracle_options(vehicle):
-    """Derivative on measurement, a lower output limit, a wrapped yaw error, a moving start, the
-    command low-pass (tau 0 on surge: passed through)."""
+def _options_scenario(**kw):
     psi0 = math.radians(-178.0)  # setpoint - psi0 = 183 deg: the yaw error must wrap to -177 deg
-    scenario = jaxauv.make_scenario(
+    assert SETPOINT[4] - psi0 > math.pi
+    return jaxauv.make_scenario(
         SETPOINT, current=[-0.05, 0.02, 0.01], duration=3.0, mixer="desaturate", actuation="thrust",
         derivative_on_measurement=True, output_limit=0.8, command_filter=[0.0, 0.2, 0.5, 0.1, 0.3],
         eta0=[0.0, 0.0, 0.0, math.radians(5.0), math.radians(-3.0), psi0],
-        nu0=[0.05, -0.02, 0.01, 0.05, -0.02, 0.03])
-    assert SETPOINT[4] - psi0 > math.pi
+        nu0=[0.05, -0.02, 0.01, 0.05, -0.02, 0.03], **kw)
+
+
+def test_rollout_matches_oracle_options(vehicle):
+    """Derivative on measurement, a lower output limit, a wrapped yaw error, a moving start, the
+    command low-pass (tau 0 on surge: passed through)."""
+    scenario = _options_scenario()
     traj, _ = _compare(vehicle, _gains(), scenario)
     # the filter acts: the commands differ from an unfiltered run's by far more than the tolerance
     plain = _rollout(vehicle, _gains(), eqx.tree_at(lambda s: s.command_filter, scenario, None,
                                                       is_leaf=lambda x: x is None))
     assert np.max(np.abs(np.asarray(plain.command) - np.asarray(traj.command))) > 0.05
+
+
+def test_rollout_matches_oracle_rate_form(vehicle):
+    """derivative_from_rate on heave, pitch and yaw (sway still differenced), perfect sensing, a moving
+    start, small steps (so the outputs stay off their limit and the D path shows): the D path from the true
+    rate."""
+    from numpy_oracle import OracleParams
+
+    def scenario(**kw):
+        return jaxauv.make_scenario(
+            [0.0, 0.02, -0.02, math.radians(2.0), math.radians(2.0)], current=[-0.05, 0.02, 0.01], duration=3.0,
+            mixer="desaturate", actuation="thrust", output_limit=0.8, command_filter=[0.0, 0.2, 0.5, 0.1, 0.3],
+            eta0=[0.0, 0.0, 0.0, math.radians(1.0), math.radians(-3.0), math.radians(1.0)],
+            nu0=[0.05, -0.02, 0.01, 0.05, -0.005, 0.03], **kw)
+
+    rated = scenario(derivative_from_rate=["heave", "pitch", "yaw"])
+    _, ref = _compare(vehicle, _gains(), rated)
+    assert OracleParams(vehicle, _gains(), rated).rate_axes == (False, False, True, True, True)
+    assert np.all(np.abs(ref["command"]) < 0.8)
+    # the two forms differ by far more than the tolerance (so the match above is the rate form's)
+    differenced = oracle_rollout(vehicle, _gains(), scenario())
+    gap = np.max(np.abs(ref["command"] - differenced["command"]), axis=0)
+    assert np.all(gap[2:] > 0.01), gap
