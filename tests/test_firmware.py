@@ -150,6 +150,11 @@ def test_export_c_refuses_what_the_firmware_lacks(tmp_path, monkeypatch, capsys)
     assert "smooth.toml" in err and "logic" in err and len(err.strip().splitlines()) == 1
     assert main(["export-c", "--ticks", "10", "--out", str(tmp_path / "o")]) == 2
     assert "--ticks" in capsys.readouterr().err
+    rated = tmp_path / "rated.toml"
+    rated.write_text(src.replace('logic = "hard"', 'logic = "hard"\nderivative_from_rate = true'))
+    assert main(["export-c", "--scenario", str(rated), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "rated.toml" in err and "derivative_from_rate" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "o").exists()
 
 

@@ -178,3 +178,26 @@ def test_port_auto_finds_the_due_native_port(monkeypatch):
     monkeypatch.setattr(list_ports, "comports", lambda: ports[:2])
     with pytest.raises(io.ConfigError, match="ttyACM1 is the Due's programming port"):
         find_due()
+
+
+def test_derivative_from_rate_is_refused_by_every_hardware_path(tmp_path, capsys):
+    """The firmware has no derivative from the measured rate and the tethered host loop passes none: deploy's
+    validation, the HIL world (tethered and the emulated Due) and the hil command refuse the option, naming it."""
+    from jaxauv.hil.models import World
+
+    with open(os.path.join(os.path.dirname(io.__file__), "data", "table4_set1.toml")) as fh:
+        text = fh.read()
+    f = tmp_path / "rated.toml"
+    f.write_text(text.replace('logic = "hard"', 'logic = "hard"\nderivative_from_rate = ["pitch", "yaw"]'))
+    vehicle, scen, seed = io.load_scenario_with_seed(f)
+    assert scen.derivative_from_rate == (False, False, False, True, True)
+    with pytest.raises(io.ConfigError, match=r"rated.toml: \[controller\] derivative_from_rate: the firmware"):
+        validate(io.recommended_gains(), scen, "g.json", str(f))
+    with pytest.raises(io.ConfigError, match=r"rated.toml: \[controller\] derivative_from_rate: the hardware"):
+        World(vehicle, io.recommended_gains(), scen, seed, where=str(f))
+    path = _gains_file(tmp_path, lambda d: None)
+    for argv in (["deploy", path, "--scenario", str(f)], ["hil", "--scenario", str(f), "--out", str(tmp_path / "o")]):
+        assert main(argv + ["--port", str(tmp_path / "nope")]) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and f"{f}: [controller] derivative_from_rate" in err, err
+    assert not (tmp_path / "o").exists()

@@ -80,6 +80,9 @@ def check_supported(scenario):
     if scenario.logic != "hard":
         raise ValueError("[controller] logic: the firmware runs the hard switching logic only, got "
                          f"{scenario.logic!r}")
+    if any(scenario.derivative_from_rate):
+        raise ValueError("[controller] derivative_from_rate: the firmware differences the estimate; it has no "
+                         "derivative from the measured rate")
     if scenario.command_filter is not None:
         taus = np.broadcast_to(np.asarray(scenario.command_filter, np.float64), (5,))
         if not np.all(np.isfinite(taus) & (taus >= 0) & (taus <= MAX_COMMAND_TAU_S)):

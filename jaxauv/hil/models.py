@@ -69,6 +69,10 @@ class World:
         if scenario.sensors is None:
             raise ConfigError(f"{where}: [sensors] enabled: the hardware path needs the sensor chain "
                               "(the Due sends readings, not the true state); set enabled = true")
+        if any(scenario.derivative_from_rate):
+            # neither end carries the rate yet: the firmware has no rate form, the host loop passes none
+            raise ConfigError(f"{where}: [controller] derivative_from_rate: the hardware-in-the-loop paths "
+                              "(firmware and tethered) have no derivative from the measured rate; set it false")
         self.vehicle, self.gains, self.scenario, self.seed = vehicle, gains, scenario, seed
         self.sensors = scenario.sensors
         self.dtype = vehicle.mass.dtype
