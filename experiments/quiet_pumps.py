@@ -2,7 +2,9 @@
 
     python experiments/quiet_pumps.py [--seeds 4] [--first-seed 10] [--levers a,b,c,f] [--only LABELS]
                                       [--commands] [--perfect] [--command-filter TAU] [--gains FILE] [--json]
+                                      [--derivative-from-rate AXES]
     python experiments/quiet_pumps.py --search SWEEPS [--settle-weight 1] --gains G --command-filter TAU --out G2
+                                      [--derivative-from-rate AXES]
 
 Both Table IV sets against the -0.05 m/s flow (experiments/scenarios/table4_robust.toml),
 sensors on, hard logic, the recommended gains unless ``--gains``.  For each variant: the
@@ -13,9 +15,14 @@ axis in the 5 % band, and the members meeting every target.  Levers: (a) the der
 filter N and gain D per axis group; (b) the estimator (Kalman acceleration noise q, the
 attitude filter's gain); (c) the mixer (the square root of the thrust demand near zero),
 measured through the per-axis command activity it is fed; (f) the controller's command
-low-pass (``[controller] command_filter_s``) at a few time constants, on all axes and per axis.
+low-pass (``[controller] command_filter_s``) at a few time constants, on all axes and per axis;
+(r) the derivative from the measured rate (``[controller] derivative_from_rate``: the Kalman
+velocity, the gyro's Euler rates) on sway, heave, pitch and yaw, with their N lowered (N is then
+the pole of a low-pass on a rate), with and without the low-pass.
 ``--command-filter`` puts a low-pass on every variant that does not set its own
-(one time constant [s] or five comma-separated in AXES order).  ``--perfect`` adds
+(one time constant [s] or five comma-separated in AXES order); ``--derivative-from-rate``
+(``true`` or axis names) the rate form on every variant that does not set its own, and on
+``--search``.  ``--perfect`` adds
 each variant's perfect-sensing targets on the paper vehicle (2 % band): the Table X
 5 deg pitch and yaw steps (settle, overshoot) and both Table IV sets (every axis's
 settle time, wall contact); the lag of a low-pass costs phase there too.  ``--search``
@@ -43,17 +50,22 @@ from jaxauv.tune import make_batch, pump_activity, verify
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 # one definition of the filter option
-from tune_targets import command_filter_arg, load, set_command_filter  # noqa: E402
+from tune_targets import (command_filter_arg, load, rate_arg, set_command_filter,  # noqa: E402
+                          set_derivative_from_rate)
 
 
 def table4_cases(spec, band_pct=5.0):
     return [(name, scen, targ.with_band(band_pct)) for name, scen, targ in spec.cases]
 
 
-def with_sensors(cases, *, kalman_q=None, attitude_gain=None, actuation=None, command_filter=None):
-    """The cases with the estimator's parameters, the actuation or the command low-pass replaced (None keeps it)."""
+def with_sensors(cases, *, kalman_q=None, attitude_gain=None, actuation=None, command_filter=None,
+                 derivative_from_rate=None):
+    """The cases with the estimator's parameters, the actuation, the command low-pass or the derivative from
+    the rate (a (5,) mask) replaced (None keeps it)."""
     out = []
     for name, scen, targ in cases:
+        if derivative_from_rate is not None:
+            scen = set_derivative_from_rate(scen, derivative_from_rate)
         if actuation is not None:
             scen = dataclasses.replace(scen, actuation=actuation)
         if command_filter is not None:
@@ -111,12 +123,13 @@ def mixer_offline(gains, batch):
     return out
 
 
-def perfect_targets(gains, t10_cases, t4_cases, plants, command_filter=None):
+def perfect_targets(gains, t10_cases, t4_cases, plants, command_filter=None, derivative_from_rate=None):
     """The perfect-sensing figures on the paper vehicle, 2 % band: Table X pitch and yaw steps, Table IV sets."""
     row = {}
     for key, cases in (("X", t10_cases), ("IV", t4_cases)):
         cases = [(n, dataclasses.replace(s, sensors=None), t.with_band(2.0)) for n, s, t in cases]
-        rep = verify(gains, make_batch(with_sensors(cases, command_filter=command_filter), plants[:1], [0]))
+        rep = verify(gains, make_batch(with_sensors(cases, command_filter=command_filter,
+                                                    derivative_from_rate=derivative_from_rate), plants[:1], [0]))
         row[f"perfect_{key}_meeting"] = [int(np.sum(rep.meets)), int(rep.meets.size)]
         for i, (case, _, _) in enumerate(rep.labels):
             for k, axis in enumerate(AXES):
@@ -242,6 +255,27 @@ def variants(base):
     for taus in ((1.0, 0.1, 0.1, 0.1, 0.1), (0.5, 0.5, 0.5, 0.2, 0.2), (0.5, 0.3, 0.3, 0.2, 0.3),
                  (1.0, 0.5, 0.5, 0.3, 0.3), (1.0, 0.3, 0.3, 0.1, 0.2), (0.5, 0.8, 0.8, 0.3, 0.5)):
         yield "f: low-pass", "tau " + "/".join(f"{x:g}" for x in taus) + " s", base, {"command_filter": taus}
+    # the derivative from the measured rate: N is now a low-pass on a rate (no differencing noise to roll off)
+    rate = (False, True, True, True, True)
+    yield "r: rate", "rate", base, {"derivative_from_rate": rate}
+    for n in (0.5, 0.25, 0.1):
+        g = scaled(base, N_sway=n, N_heave=n, N_pitch=n, N_yaw=n)
+        yield "r: rate", f"rate + N x{n}", g, {"derivative_from_rate": rate}
+        yield "r+f", f"rate + N x{n} + tau 1/0.1/0.1/0.1/0.1 s", g, {"derivative_from_rate": rate,
+                                                                  "command_filter": (1.0, 0.1, 0.1, 0.1, 0.1)}
+    yield "r+f", "rate + tau 1/0.1/0.1/0.1/0.1 s", base, {"derivative_from_rate": rate,
+                                                         "command_filter": (1.0, 0.1, 0.1, 0.1, 0.1)}
+    # with the rate form the angle estimate feeds only the P paths: a slower attitude filter (and Kalman q)
+    # quietens those without touching the derivative
+    chosen = (1.0, 0.1, 0.1, 0.1, 0.1)
+    for n in (0.5, 0.25, 0.1):
+        g = scaled(base, N_sway=n, N_heave=n, N_pitch=n, N_yaw=n)
+        for q, k in ((None, 0.02), (0.002, 0.02), (0.002, 0.01)):
+            label = f"rate + N x{n}" + ("" if q is None else f" + q {q}") + f" + K {k}"
+            est = {"attitude_gain": k, **({} if q is None else {"kalman_q": q})}
+            yield "r+b", label, g, {"derivative_from_rate": rate, **est}
+            yield "r+b+f", label + " + tau 1/0.1/0.1/0.1/0.1 s", g, {"derivative_from_rate": rate,
+                                                                     "command_filter": chosen, **est}
 
 
 def main():
@@ -255,6 +289,9 @@ def main():
     ap.add_argument("--perfect", action="store_true", help="also the perfect-sensing targets of each variant")
     ap.add_argument("--command-filter", type=command_filter_arg, default=None,
                     help="command low-pass [s] on every variant that sets none, one or five (AXES order)")
+    ap.add_argument("--derivative-from-rate", type=rate_arg, default=None,
+                    help="the derivative from the measured rate (true or comma-separated axes) on every variant "
+                         "that sets none, and on --search")
     ap.add_argument("--search", type=int, default=0, metavar="SWEEPS",
                     help="instead of the lever table: a coordinate search on the hard logic from --gains and "
                          "--command-filter over SEARCH_GAINS and SEARCH_TAUS, SWEEPS sweeps")
@@ -264,9 +301,10 @@ def main():
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     gains = io.recommended_gains() if args.gains == "recommended" else io.load_gains(args.gains)
-    spec = load("table4_robust.toml", args.command_filter)
+    rate = args.derivative_from_rate
+    spec = load("table4_robust.toml", args.command_filter, rate)
     cases = table4_cases(spec)
-    t10, t4 = load("table10.toml", args.command_filter), load("table4_perfect.toml", args.command_filter)
+    t10, t4 = load("table10.toml", args.command_filter, rate), load("table4_perfect.toml", args.command_filter, rate)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     if args.search:
         cf = args.command_filter if args.command_filter is not None else 0.0
@@ -277,7 +315,9 @@ def main():
                                          period=float(np.asarray(spec.scenario.control_period)))
         if args.out:
             io.save_gains(g, args.out)
-        print(json.dumps({"score": value, "command_filter_s": taus, "gains": g.to_dict(), "improvements": history}))
+        print(json.dumps({"score": value, "command_filter_s": taus, "gains": g.to_dict(),
+                          "derivative_from_rate": [a for a, on in zip(AXES, rate or ()) if on],
+                          "improvements": history}))
         return
     only = None if args.only is None else set(args.only.split(","))
     levers = None if args.levers is None else set(args.levers.split(","))
@@ -290,7 +330,8 @@ def main():
         row = {"lever": lever, "variant": label,
                **evaluate(g, with_sensors(cases, **sens), spec.plants, seeds, with_commands=args.commands)}
         if args.perfect:
-            row.update(perfect_targets(g, t10.cases, t4.cases, t10.plants, sens.get("command_filter")))
+            row.update(perfect_targets(g, t10.cases, t4.cases, t10.plants, sens.get("command_filter"),
+                                       sens.get("derivative_from_rate")))
         rows.append(row)
         if not args.json:
             print(json.dumps(row), flush=True)

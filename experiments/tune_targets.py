@@ -1,7 +1,7 @@
 """Every tuning target of the gradient-tuning issue, measured on the hard logic for one gains file.
 
-    python experiments/tune_targets.py [--gains FILE] [--command-filter TAU] [--before] [--json]
-                                       [--seeds 10] [--first-seed 10]
+    python experiments/tune_targets.py [--gains FILE] [--command-filter TAU] [--derivative-from-rate AXES]
+                                       [--before] [--json] [--seeds 10] [--first-seed 10]
 
 Perfect sensing (2 % band, the paper's simulation condition): the Table X
 commands (5 deg pitch, 5 deg yaw, both) on the paper vehicle, the two Table IV
@@ -14,8 +14,10 @@ activity over the last 20 s of the Table IV sets (target <= 3 % of full flow
 per pump).  Each figure is printed beside its target with met / missed, and
 the settle times beside the bang-bang minimum (jaxauv.evaluate.bang_bang_time).
 ``--command-filter`` sets the controller's command low-pass (one time constant
-[s], or five comma-separated in AXES order) on every scenario the script loads;
-``--before`` measures the recommended gains without it as well, side by side.
+[s], or five comma-separated in AXES order) on every scenario the script loads, and
+``--derivative-from-rate`` the controller's derivative from the measured rate (``true``: sway,
+heave, pitch, yaw, or comma-separated axis names); ``--before`` measures the recommended gains
+without either as well, side by side.
 """
 
 import argparse
@@ -48,6 +50,24 @@ def command_filter_arg(text: str):
     return taus[0] if len(taus) == 1 else tuple(taus)
 
 
+def rate_arg(text: str):
+    """``--derivative-from-rate``: ``true``, ``false`` or comma-separated axis names (as the file key)."""
+    from jaxauv.controller import RATE_AXES, rate_axes
+
+    if text.lower() in ("true", "false"):
+        return rate_axes(text.lower() == "true")
+    names = [x.strip() for x in text.split(",") if x.strip()]
+    bad = [x for x in names if x not in RATE_AXES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"{text!r}: true, false or axes among {', '.join(RATE_AXES)}")
+    return rate_axes(names)
+
+
+def set_derivative_from_rate(scen, mask):
+    """``scen`` with the controller's derivative from the measured rate on the axes of ``mask`` (5 bools)."""
+    return dataclasses.replace(scen, derivative_from_rate=tuple(bool(x) for x in mask))
+
+
 def set_command_filter(scen, tau):
     """``scen`` with the command low-pass ``tau`` [s] (one, or five in axis order)."""
     return dataclasses.replace(scen, command_filter=jnp.broadcast_to(jnp.asarray(tau, scen.dt.dtype), (5,)))
@@ -61,9 +81,15 @@ def with_command_filter(spec, tau):
                          cases=[(n, set_command_filter(s, tau), t) for n, s, t in spec.cases])
 
 
-def load(name, command_filter=None):
-    """A tuning file of experiments/scenarios with the command low-pass set (None: as the file says)."""
-    return with_command_filter(io.load_tuning(os.path.join(SCEN, name)), command_filter)
+def load(name, command_filter=None, derivative_from_rate=None):
+    """A tuning file of experiments/scenarios with the command low-pass and the derivative from the rate
+    set (None: as the file says)."""
+    spec = with_command_filter(io.load_tuning(os.path.join(SCEN, name)), command_filter)
+    if derivative_from_rate is None:
+        return spec
+    mask = derivative_from_rate
+    return spec._replace(scenario=set_derivative_from_rate(spec.scenario, mask),
+                         cases=[(n, set_derivative_from_rate(s, mask), t) for n, s, t in spec.cases])
 
 
 def _cases(spec, sensors: bool, band_pct: float):
@@ -112,10 +138,10 @@ def _rows(rep, plant_filter=None):
     return out
 
 
-def measure(gains, seeds, command_filter=None):
-    t10 = load("table10.toml", command_filter)
-    t4 = load("table4_perfect.toml", command_filter)
-    t4s = load("table4_robust.toml", command_filter)
+def measure(gains, seeds, command_filter=None, derivative_from_rate=None):
+    t10 = load("table10.toml", command_filter, derivative_from_rate)
+    t4 = load("table4_perfect.toml", command_filter, derivative_from_rate)
+    t4s = load("table4_robust.toml", command_filter, derivative_from_rate)
     relax = lambda spec: (lambda targ, p: targ if p == 0 else  # noqa: E731
                           targ.relaxed(spec.robust_settle_factor, spec.robust_overshoot_pct))
     doc = {}
@@ -146,6 +172,7 @@ def measure(gains, seeds, command_filter=None):
     doc["seeds"] = list(seeds)
     doc["command_filter_s"] = (None if t10.scenario.command_filter is None
                                else [round(float(x), 6) for x in np.asarray(t10.scenario.command_filter)])
+    doc["derivative_from_rate"] = [a for a, on in zip(AXES, t10.scenario.derivative_from_rate) if on]
     return doc
 
 
@@ -165,7 +192,8 @@ def _print(doc):
     print(f"\npump activity, Table IV sensors on, last 20 s, median over seeds per pump: "
           f"{', '.join(f'{x:.1f}' for x in p['per_pump_median'])} % (target <= {p['target']:g}): "
           f"{'met' if p['met'] else 'MISSED'}")
-    print(f"command low-pass: {doc['command_filter_s'] or 'none'} s")
+    print(f"command low-pass: {doc['command_filter_s'] or 'none'} s; derivative from the rate: "
+          f"{', '.join(doc['derivative_from_rate']) or 'none'}")
     print("bang-bang minimum times: " + ", ".join(f"{k} {v:.2f} s" for k, v in doc["bang_bang_time_s"].items()))
 
 
@@ -174,16 +202,19 @@ def main():
     ap.add_argument("--gains", default="recommended", help="gains JSON or 'recommended'")
     ap.add_argument("--command-filter", type=command_filter_arg, default=None,
                     help="command low-pass time constant [s], one or five (AXES order); default: the files'")
+    ap.add_argument("--derivative-from-rate", type=rate_arg, default=None,
+                    help="true, false or comma-separated axes (sway, heave, pitch, yaw): the derivative from the "
+                         "measured rate; default: the files'")
     ap.add_argument("--before", action="store_true",
-                    help="also measure the recommended gains with the files' controller (no --command-filter): "
-                         "the JSON is then {before, after}")
+                    help="also measure the recommended gains with the files' controller (no --command-filter, "
+                         "no --derivative-from-rate): the JSON is then {before, after}")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--first-seed", type=int, default=10)
     args = ap.parse_args()
     gains = io.recommended_gains() if args.gains == "recommended" else io.load_gains(args.gains)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
-    doc = measure(gains, seeds, args.command_filter)
+    doc = measure(gains, seeds, args.command_filter, args.derivative_from_rate)
     before = measure(io.recommended_gains(), seeds) if args.before else None
     if args.json:
         print(json.dumps(doc if before is None else {"before": before, "after": doc}, allow_nan=False))
