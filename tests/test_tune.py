@@ -357,18 +357,15 @@ def test_truncated_backpropagation_keeps_values_and_cuts_gradients():
     scen = make_scenario(PITCH5, duration=1.2, logic="smooth", pipe_diameter=0.8)
     base = io.recommended_gains()
 
-    def pitch_sum(p, window, remat=False):
+    def pitch_sum(p, window):
         g = eqx.tree_at(lambda g: g.P, base, p)
-        return jnp.sum(rollout(vehicle, g, scen, gradient_window=window, checkpoint_ticks=remat).eta[:, 4])
+        return jnp.sum(rollout(vehicle, g, scen, gradient_window=window).eta[:, 4])
 
+    # (the rematerialised tick, checkpoint_ticks, is the tuning loss's default: its gradient is checked
+    # against central differences in test_loss_gradient_matches_central_differences_for_gains_and_coefficients)
     full = jax.jit(jax.value_and_grad(lambda p: pitch_sum(p, None)))(base.P)
     cut = jax.jit(jax.value_and_grad(lambda p: pitch_sum(p, 4)))(base.P)
     assert float(cut[0]) == float(full[0])  # forward values unchanged
-    # a tick rematerialised in the reverse pass: the same value and gradient (only the cost moves)
-    remat = jax.jit(jax.value_and_grad(lambda p: pitch_sum(p, None, True)))(base.P)
-    # (the same arithmetic; XLA fuses the rematerialised program differently: float32 rounding apart)
-    assert float(remat[0]) == pytest.approx(float(full[0]), rel=1e-6)
-    np.testing.assert_allclose(np.asarray(remat[1]), np.asarray(full[1]), rtol=1e-5, atol=1e-9)
     assert np.linalg.norm(np.asarray(full[1])) > 0
     assert np.all(np.isfinite(np.asarray(cut[1])))
     # later windows no longer see how the gains moved the state at their start: a smaller sensitivity
