@@ -1,7 +1,8 @@
 """Cost of the tuner's derivatives against one forward evaluation, before and after, in one process.
 
     python experiments/bench_derivatives.py [--axes all|pitch,yaw] [--repeats 5] [--layouts before,after]
-        [--derivatives forward,reverse,jacfwd]
+        [--derivatives forward,reverse,jacfwd,split,population,population_split] [--tangents 1,5,10,20]
+        [--host-devices 2]
 
 The batch of tune_compare.py (table10 on the nominal paper vehicle, sensors
 on, smooth logic, seeds 0 and 1: 6 members).  For each rollout layout of the
@@ -12,21 +13,42 @@ plant layout, ``vectorised=True``; ``noremat``: ``after`` without the
 checkpointed tick, ``checkpoint_ticks=False``) it times the forward
 residuals, value_and_grad of the summed loss (reverse) and the jacfwd of the
 residuals (forward mode over the free log-gains): medians of repeated calls
-after compilation.  Prints JSON.
+after compilation.  ``split`` is the jacfwd with its tangents split over
+``--host-devices`` XLA CPU devices (one per core); ``population`` and
+``population_split`` time CMA-ES's population call (``--popsize``) on one
+device and split the same way.  ``--tangents 1,5,10,20`` times the residuals'
+jvps along the first k unit tangents (how a Jacobian's cost grows with its
+width).  Prints JSON.
 """
 
 import argparse
 import dataclasses
 import json
 import os
+import sys
 import time
 
-import jax
-import numpy as np
 
-from jaxauv import io
-from jaxauv.jets import AXES
-from jaxauv.tune import _lm_jacobian, _lm_residuals, _loss_and_grad, problem_from_spec
+def _host_devices(argv) -> int:
+    """--host-devices must act before jax is imported (XLA reads XLA_FLAGS once)."""
+    for i, a in enumerate(argv):
+        if a.startswith("--host-devices"):
+            return int(a.split("=", 1)[1] if "=" in a else argv[i + 1])
+    return 2
+
+
+_N_HOST = _host_devices(sys.argv[1:])
+if _N_HOST > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                               f" --xla_force_host_platform_device_count={_N_HOST}").strip()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxauv import io  # noqa: E402
+from jaxauv.jets import AXES  # noqa: E402
+from jaxauv.tune import _jitted, _lm_jacobian, _lm_residuals, _loss_and_grad, _options, problem_from_spec  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 LAYOUTS = {"before": dict(skip_far=False, flat_carry=False), "wall": dict(skip_far=True, flat_carry=False),
@@ -54,9 +76,13 @@ def main():
     ap.add_argument("--layouts", default="before,after", help=f"comma list of {', '.join(LAYOUTS)}")
     ap.add_argument("--derivatives", default="forward,reverse,jacfwd",
                     help="comma list of what to time (forward is always timed: the ratios need it)")
+    ap.add_argument("--tangents", default="", help="comma list of jvp widths k to time (first k unit tangents)")
+    ap.add_argument("--host-devices", type=int, default=_N_HOST, help="XLA CPU devices for split (default 2)")
+    ap.add_argument("--popsize", type=int, default=12, help="CMA-ES population for population(_split)")
     args = ap.parse_args()
     which = set(args.derivatives.split(","))
-    bad = [x for x in args.layouts.split(",") if x not in LAYOUTS] + sorted(which - {"forward", "reverse", "jacfwd"})
+    known = {"forward", "reverse", "jacfwd", "split", "population", "population_split"}
+    bad = [x for x in args.layouts.split(",") if x not in LAYOUTS] + sorted(which - known)
     if bad:
         ap.error(f"unknown layout or derivative {bad}")
     full = io.load_tuning(os.path.join(HERE, "scenarios", "table10.toml"))
@@ -65,7 +91,8 @@ def main():
     hand = io.load_gains(os.path.join(HERE, "gains", "hand_tuned.json"))
     gmap, train, _ = problem_from_spec(spec._replace(axes=axes), hand)
     th = gmap.theta0()
-    out = {"tangents": gmap.size, "members": train.size}
+    out = {"tangents": gmap.size, "members": train.size, "host_devices": len(jax.devices())}
+    n_dev = min(args.host_devices, len(jax.devices()))
     for name in args.layouts.split(","):
         cfg = dataclasses.replace(spec.loss, **LAYOUTS[name])
         row = {"load_1min": os.getloadavg()[0]}
@@ -79,6 +106,23 @@ def main():
             row["jacfwd_s"], row["jacfwd_compile_s"] = median_seconds(
                 lambda: _lm_jacobian(th, gmap, train, cfg), args.repeats)
             row["jacfwd_over_forward"] = row["jacfwd_s"] / row["forward_s"]
+        fns = _jitted(_options(cfg))
+        if "split" in which and n_dev > 1:
+            row["split_s"], row["split_compile_s"] = median_seconds(
+                lambda: fns["jacobian_split"](th, gmap, train, cfg, n_dev), args.repeats)
+            row["split_over_forward"] = row["split_s"] / row["forward_s"]
+        pop = jnp.tile(th, (args.popsize, 1))
+        if "population" in which:
+            row["population_s"], row["population_compile_s"] = median_seconds(
+                lambda: fns["population"](pop, gmap, train, cfg), args.repeats)
+        if "population_split" in which and n_dev > 1:
+            row["population_split_s"], row["population_split_compile_s"] = median_seconds(
+                lambda: fns["population_split"](pop, gmap, train, cfg, n_dev), args.repeats)
+        for k in [int(x) for x in args.tangents.split(",") if x]:
+            tans = jnp.eye(gmap.size, dtype=th.dtype)[:k]
+            row[f"jvp{k}_s"], row[f"jvp{k}_compile_s"] = median_seconds(
+                lambda: fns["jvps"](th, tans, gmap, train, cfg), args.repeats)
+            row[f"jvp{k}_over_forward"] = row[f"jvp{k}_s"] / row["forward_s"]
         out[name] = row
         print(json.dumps({name: row}), flush=True)
     print(json.dumps(out))

@@ -2,7 +2,7 @@
 
     python experiments/tune_compare.py [--json] [--budget-s 240] [--check-every 5]
         [--methods lm,lm_check2,lm_exact,adam,cma]
-        [--layout tree|vec|vec_opts]
+        [--layout tree|vec|vec_opts] [--host-devices 1,2]
 
 One process, one scenario batch (experiments/scenarios/table10.toml on the
 nominal paper vehicle: 5 deg pitch, 5 deg yaw and both, sensors on, 5 % band,
@@ -21,6 +21,13 @@ target" means the hard check (hard logic, quantised sensors, step_info on the
 true state) meets every target of the batch; the check's rollouts are counted.
 A method that does not reach the target within the budget reports null.
 
+``--host-devices 1,2`` runs every method once per device count: with 2, the
+Jacobian's tangents (LM) and the population (CMA-ES) are split over two XLA
+CPU devices, one per core (``LossConfig.host_devices``); the trials, Adam's
+reverse pass and the hard check stay on one.  Runs on more than one device
+are named ``method/Ndev``; the best gradient and the best gradient-free entry
+are picked over all of them, so both kinds get the same cores.
+
 Cost is also given in forward-rollout equivalents: seconds divided by the
 measured time of one batched forward rollout of the training batch, times the
 batch size.  ``derivative_cost`` measures, at this batch size, one reverse
@@ -37,16 +44,31 @@ import argparse
 import dataclasses
 import json
 import os
+import sys
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
 
-from jaxauv import io
-from jaxauv.jets import AXES
-from jaxauv.lm import LMOptions
-from jaxauv.tune import (_lm_jacobian, _lm_residuals, _loss_and_grad, _population_loss, cma_tune, lm_tune,
+def _max_host_devices(argv) -> int:
+    """--host-devices must act before jax is imported (XLA reads XLA_FLAGS once)."""
+    for i, a in enumerate(argv):
+        if a.startswith("--host-devices"):
+            return max(int(x) for x in (a.split("=", 1)[1] if "=" in a else argv[i + 1]).split(","))
+    return 1
+
+
+_N_HOST = _max_host_devices(sys.argv[1:])
+if _N_HOST > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                               f" --xla_force_host_platform_device_count={_N_HOST}").strip()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from jaxauv import io  # noqa: E402
+from jaxauv.jets import AXES  # noqa: E402
+from jaxauv.lm import LMOptions  # noqa: E402
+from jaxauv.tune import (_lm_jacobian, _lm_residuals, _loss_and_grad, _population_loss, cma_tune, lm_tune,  # noqa: E402
                          problem_from_spec, tune, verify)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -82,13 +104,17 @@ def _median_seconds(fn, repeats=5):
     return float(np.median(times))
 
 
-def derivative_cost(gmap, train, cfg, theta0):
-    """Median seconds of one forward evaluation, one reverse pass and one jacfwd, and their ratios."""
+def derivative_cost(gmap, train, cfg, theta0, reverse=True):
+    """Median seconds of one forward evaluation, one reverse pass and one jacfwd, and their ratios
+    (the jacfwd split over ``cfg.host_devices``; ``reverse=False`` leaves the reverse pass out)."""
     fwd = _median_seconds(lambda: _lm_residuals(theta0, gmap, train, cfg))
-    rev = _median_seconds(lambda: _loss_and_grad(theta0, gmap, train, cfg, None))
     jac = _median_seconds(lambda: _lm_jacobian(theta0, gmap, train, cfg))
-    return {"forward_s": fwd, "reverse_s": rev, "jacfwd_s": jac, "reverse_over_forward": rev / fwd,
-            "jacfwd_over_forward": jac / fwd, "tangents": gmap.size, "members": train.size}
+    out = {"forward_s": fwd, "jacfwd_s": jac, "jacfwd_over_forward": jac / fwd, "tangents": gmap.size,
+           "members": train.size, "host_devices": cfg.host_devices}
+    if reverse:
+        rev = _median_seconds(lambda: _loss_and_grad(theta0, gmap, train, cfg, None))
+        out.update(reverse_s=rev, reverse_over_forward=rev / fwd)
+    return out
 
 
 def _summary(r, forward_s, members):
@@ -108,62 +134,84 @@ def _summary(r, forward_s, members):
             "improved_on_start": r.improved, "final": final_metrics(r.report)}
 
 
-def run(axes, spec, hand, budget, check_every, popsize, methods):
+def run(axes, spec, hand, budget, check_every, popsize, methods, devices=(1,)):
     gmap, train, verify_batch = problem_from_spec(spec._replace(axes=tuple(axes)), hand)
     theta0 = gmap.theta0()
-    cfg = spec.loss
+    compile_s, results, costs = {}, {}, {}
+    for n_dev in devices:
+        cfg = dataclasses.replace(spec.loss, host_devices=n_dev)
+        tag = "" if n_dev == 1 else f"/{n_dev}dev"
+        c, res, cost, forward_s, lam = _race(gmap, train, verify_batch, theta0, cfg, budget, check_every,
+                                             popsize, methods, tag, spec.learning_rate)
+        compile_s.update(c)
+        results.update(res)
+        costs[n_dev] = cost
+        if n_dev == devices[0]:
+            forward_one = forward_s
+    return _report(gmap, train, results, compile_s, costs[devices[0]], forward_one, lam, budget, spec.loss,
+                   {n: costs[n] for n in devices[1:] if costs[n]})
+
+
+def _race(gmap, train, verify_batch, theta0, cfg, budget, check_every, popsize, methods, tag, learning_rate):
     lam = popsize or 4 + int(3 * np.log(gmap.size))
     compile_s, results = {}, {}
 
     t = time.perf_counter()
     verify(gmap.gains(theta0), verify_batch)
     jax.block_until_ready(_lm_residuals(theta0, gmap, train, cfg))
-    compile_s["verify_and_forward"] = time.perf_counter() - t
+    compile_s["verify_and_forward" + tag] = time.perf_counter() - t
     if {"lm", "lm_exact", "lm_check2"} & set(methods):
         t = time.perf_counter()
         jax.block_until_ready(_lm_jacobian(theta0, gmap, train, cfg))
-        compile_s["lm"] = time.perf_counter() - t
-    if "adam" in methods:
+        compile_s["lm" + tag] = time.perf_counter() - t
+    if "adam" in methods and not tag:  # the reverse pass is not split: one run of Adam is enough
         t = time.perf_counter()
         jax.block_until_ready(_loss_and_grad(theta0, gmap, train, cfg, None))
         compile_s["adam"] = time.perf_counter() - t
     if "cma" in methods:
         t = time.perf_counter()
         jax.block_until_ready(_population_loss(jnp.tile(theta0, (lam, 1)), gmap, train, cfg))
-        compile_s["cma"] = time.perf_counter() - t
-    cost = derivative_cost(gmap, train, cfg, theta0) if {"lm", "adam"} <= set(methods) else None
+        compile_s["cma" + tag] = time.perf_counter() - t
+    # on several devices only the Jacobian is split: its cost is measured, the reverse pass is not again
+    cost = (derivative_cost(gmap, train, cfg, theta0, reverse=not tag)
+            if ({"lm", "adam"} <= set(methods) or (tag and "lm" in methods)) else None)
     forward_s = cost["forward_s"] if cost else _median_seconds(lambda: _lm_residuals(theta0, gmap, train, cfg))
 
     if "lm" in methods:
-        results["lm"] = lm_tune(gmap, train, cfg, steps=1000, verify_batch=verify_batch, check_every=1,
+        results["lm" + tag] = lm_tune(gmap, train, cfg, steps=1000, verify_batch=verify_batch, check_every=1,
                                 stop_at_target=True, max_seconds=budget)
     if "lm_check2" in methods:  # the same LM, its hard check after every second accepted step only
-        results["lm_check2"] = lm_tune(gmap, train, cfg, steps=1000, verify_batch=verify_batch, check_every=2,
+        results["lm_check2" + tag] = lm_tune(gmap, train, cfg, steps=1000, verify_batch=verify_batch, check_every=2,
                                        stop_at_target=True, max_seconds=budget)
     if "lm_exact" in methods:  # the solver before Broyden updates: a true Jacobian after every accepted step
-        results["lm_exact"] = lm_tune(gmap, train, cfg, steps=1000, verify_batch=verify_batch, check_every=1,
+        results["lm_exact" + tag] = lm_tune(gmap, train, cfg, steps=1000, verify_batch=verify_batch, check_every=1,
                                       stop_at_target=True, max_seconds=budget,
                                       options=LMOptions(ftol=1e-3, broyden=False))
-    if "adam" in methods:
-        results["adam"] = tune(gmap, train, cfg, steps=100000, learning_rate=spec.learning_rate,
+    if "adam" in methods and not tag:
+        results["adam"] = tune(gmap, train, cfg, steps=100000, learning_rate=learning_rate,
                                verify_batch=verify_batch, check_every=check_every, stop_at_target=True,
                                max_seconds=budget)
     if "cma" in methods:
-        results["cma"] = cma_tune(gmap, train, cfg, max_evaluations=10**9, sigma0=0.3, popsize=lam,
+        results["cma" + tag] = cma_tune(gmap, train, cfg, max_evaluations=10**9, sigma0=0.3, popsize=lam,
                                   verify_batch=verify_batch, check_every=max(1, check_every // 4),
                                   stop_at_target=True, max_seconds=budget)
+    # forward-rollout equivalents are in units of one single-device forward evaluation of the batch
     summ = {k: _summary(v, forward_s, train.size) for k, v in results.items()}
+    return compile_s, summ, cost, forward_s, lam
 
+
+def _report(gmap, train, summ, compile_s, cost, forward_s, lam, budget, cfg, split_costs):
     def best(names):
         got = [(summ[n]["seconds_to_target"], n) for n in names if n in summ
                and summ[n]["seconds_to_target"] is not None]
         return min(got)[1] if got else next((n for n in names if n in summ), None)
 
-    g, c = best(("lm", "lm_check2", "lm_exact", "adam")), "cma" if "cma" in summ else None
+    grads = [n for n in summ if n.split("/")[0] in ("lm", "lm_check2", "lm_exact", "adam")]
+    g, c = best(grads), best([n for n in summ if n.split("/")[0] == "cma"])
     pick = lambda name, key: None if name is None else summ[name][key]  # noqa: E731
     return {
         "n_params": gmap.size,
-        "grad_method": g,
+        "grad_method": g, "baseline_method": c,
         "grad_seconds_to_target": pick(g, "seconds_to_target"),
         "baseline_seconds_to_target": pick(c, "seconds_to_target"),
         "grad_rollouts": pick(g, "rollouts_to_target"),
@@ -179,6 +227,7 @@ def run(axes, spec, hand, budget, check_every, popsize, methods):
         "layout": {"vectorised": cfg.vectorised, "compiler_options": cfg.compiler_options},
         "batch_members": train.size,
         "methods": summ, "derivative_cost": cost, "forward_seconds": forward_s,
+        "split_derivative_cost": {str(n): v for n, v in split_costs.items()}, "host_devices": len(jax.devices()),
     }
 
 
@@ -194,7 +243,12 @@ def main():
                          ".compiler_options; default: the tuning file's)")
     ap.add_argument("--methods", default="lm,adam,cma", help="comma-separated subset of lm, lm_check2 (LM, hard check every second step), "
                     "lm_exact (LM without Broyden updates), adam, cma")
+    ap.add_argument("--host-devices", default="1", help="comma list of device counts to run every method on "
+                    "(e.g. 1,2: LM's Jacobian and CMA-ES's population split over 2 XLA CPU devices)")
     args = ap.parse_args()
+    devices = tuple(int(x) for x in args.host_devices.split(","))
+    if any(d < 1 for d in devices) or max(devices) > len(jax.devices()):
+        ap.error(f"--host-devices: counts from 1 to {len(jax.devices())}, got {args.host_devices}")
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     known = ("lm", "lm_check2", "lm_exact", "adam", "cma")
     bad = [m for m in methods if m not in known]
@@ -208,8 +262,8 @@ def main():
         spec = spec._replace(loss=dataclasses.replace(spec.loss, vectorised=args.layout != "tree",
                                                       compiler_options=args.layout == "vec_opts"))
     hand = io.load_gains(HAND)
-    out = [run(("pitch", "yaw"), spec, hand, args.budget_s, args.check_every, args.popsize, methods),
-           run(AXES, spec, hand, args.budget_s, args.check_every, args.popsize, methods)]
+    out = [run(("pitch", "yaw"), spec, hand, args.budget_s, args.check_every, args.popsize, methods, devices),
+           run(AXES, spec, hand, args.budget_s, args.check_every, args.popsize, methods, devices)]
     if args.json:
         print(json.dumps(out, allow_nan=False))
         return
@@ -224,12 +278,13 @@ def main():
                   f"{m['iterations_to_target']} iterations; compile {r['compile_seconds'].get(name, 0):.0f} s); "
                   f"{fin['members_meeting']}/{fin['members']} members meet")
         if r["grad_seconds_to_target"] and r["baseline_seconds_to_target"]:
-            print(f"  best gradient ({r['grad_method']}) vs CMA-ES: "
+            print(f"  best gradient ({r['grad_method']}) vs CMA-ES ({r['baseline_method']}): "
                   f"{r['baseline_seconds_to_target'] / r['grad_seconds_to_target']:.1f}x wall")
-        c = r["derivative_cost"]
-        if c:
-            print(f"  derivative cost: reverse/forward {c['reverse_over_forward']:.1f}, "
-                  f"jacfwd({c['tangents']})/forward {c['jacfwd_over_forward']:.1f}")
+        for c in [r["derivative_cost"], *r["split_derivative_cost"].values()]:
+            if c:
+                rev = f"reverse/forward {c['reverse_over_forward']:.1f}, " if "reverse_s" in c else ""
+                print(f"  derivative cost on {c['host_devices']} device(s): {rev}"
+                      f"jacfwd({c['tangents']})/forward {c['jacfwd_over_forward']:.1f}")
 
 
 if __name__ == "__main__":

@@ -50,6 +50,9 @@ I_FLOOR = 1e-3
 STEP_TOL = 1e-9
 DEFAULT_BAND_PCT = 2.0
 """Settling band when a target file gives none [% of the step] (MATLAB's stepinfo default)."""
+LM_CHECK_EVERY = 2
+"""Accepted Levenberg-Marquardt steps between hard checks in ``jaxauv tune``: every second step was
+faster to target than every step in each race measured (docs/model.md §13); the last point is checked anyway."""
 PUMP_WINDOW_S = 20.0
 """Pump activity is measured over the last this many seconds of a run [s]."""
 HOLD_SCALE = (0.01, 0.005, 0.005, math.radians(0.5), math.radians(0.5))
@@ -160,6 +163,10 @@ class LossConfig:
     """Rematerialise each tick in the reverse pass (:func:`jaxauv.simulate.rollout`; same values
     and gradients): reverse mode stores the loop state only and recomputes each tick on the way
     back, which halved the reverse pass on XLA:CPU (docs/model.md, "Derivative cost")."""
+    host_devices: int = 1
+    """Split the Jacobian's tangents and the CMA-ES population over this many XLA devices
+    (on a CPU, ``--xla_force_host_platform_device_count``: one per core); fewer if fewer exist.
+    Same values: each device runs the same per-vehicle program on its share."""
 
     def __post_init__(self):
         if self.aggregate not in ("mean", "cvar", "max"):
@@ -170,6 +177,8 @@ class LossConfig:
             raise ValueError(f"tuning.margin must lie in (0, 1], got {self.margin}")
         if not self.width > 0:
             raise ValueError(f"tuning.width must be > 0, got {self.width}")
+        if not (isinstance(self.host_devices, int) and self.host_devices >= 1):
+            raise ValueError(f"host_devices must be an integer >= 1, got {self.host_devices!r}")
         for k in ("effort_weight", "tracking_weight", "envelope_weight", "hinge_weight", "wall_weight",
                   "hold_weight", "pump_weight"):
             v = getattr(self, k)
@@ -508,6 +517,56 @@ def _residuals_and_jacobian(theta, gmap, batch, cfg):
     return r, jac
 
 
+def _residuals_and_jvps(theta, tangents, gmap, batch, cfg):
+    # the residuals and their directional derivatives along the rows of tangents (k, n): (R,), (k, R);
+    # jacfwd is this with the identity, and k < n measures how the cost grows with the tangents
+    def f(th):
+        return batch_residuals(th, gmap, batch, cfg)
+    return jax.vmap(lambda t: jax.jvp(f, (theta,), (t,)), out_axes=(None, 0))(tangents)
+
+
+_SPLIT = "host_devices"
+
+
+def _split_over_devices(fn, rows, args, n_devices):
+    """``fn(rows_part, *args)`` on ``n_devices`` XLA devices, ``rows`` split along axis 0 (padded
+    with copies of the last row), the results' axis 0 concatenated and the padding dropped.
+
+    The devices run in parallel (on XLA:CPU one per core with
+    ``--xla_force_host_platform_device_count``); ``args`` are replicated."""
+    from jax.sharding import Mesh, PartitionSpec as P
+    n = rows.shape[0]
+    per = -(-n // n_devices)
+    padded = jnp.concatenate([rows, jnp.repeat(rows[-1:], per * n_devices - n, axis=0)])
+    mesh = Mesh(np.array(jax.devices()[:n_devices]), (_SPLIT,))
+    dyn, static = eqx.partition(args, eqx.is_array)
+
+    def body(part, dyn):
+        out = fn(part[0], *eqx.combine(dyn, static))  # the local block: (1, per, ...)
+        return jax.tree.map(lambda x: x[None], out)  # a leading device axis for every output
+
+    out = jax.shard_map(body, mesh=mesh, in_specs=(P(_SPLIT), P()), out_specs=P(_SPLIT),
+                        check_vma=False)(padded.reshape(n_devices, per, *rows.shape[1:]), dyn)
+    return out
+
+
+def _residuals_and_jacobian_split(theta, gmap, batch, cfg, n_devices):
+    # the tangents split over the devices, each device paying the primal once (1/20 of its work)
+    _TRACES["loss"] += 1
+    eye = jnp.eye(theta.shape[0], dtype=theta.dtype)
+    r, jt = _split_over_devices(lambda tans, th, gm, b: _residuals_and_jvps(th, tans, gm, b, cfg),
+                                eye, (theta, gmap, batch), n_devices)
+    return r[0], jt.reshape(-1, jt.shape[-1])[:theta.shape[0]].T
+
+
+def _population_split(thetas, gmap, batch, cfg, n_devices):
+    # each device's part of the population skips the wall on its own members' clearance: same values
+    # (the skipped smooth contact is below 1e-15 N) and no collective between the devices
+    out = _split_over_devices(lambda part, gm, b: _population(part, gm, b, cfg), thetas, (gmap, batch),
+                              n_devices)
+    return out.reshape(-1)[:thetas.shape[0]]
+
+
 _POPULATION = "population"
 
 
@@ -524,7 +583,10 @@ def _jitted(options: tuple):
     return {"jacobian": eqx.filter_jit(_residuals_and_jacobian, **kw),
             "residuals": eqx.filter_jit(batch_residuals, **kw),
             "loss_and_grad": eqx.filter_jit(jax.value_and_grad(batch_loss, has_aux=True), **kw),
-            "population": eqx.filter_jit(_population, **kw)}
+            "population": eqx.filter_jit(_population, **kw),
+            "jvps": eqx.filter_jit(_residuals_and_jvps, **kw),
+            "jacobian_split": eqx.filter_jit(_residuals_and_jacobian_split, **kw),
+            "population_split": eqx.filter_jit(_population_split, **kw)}
 
 
 def _options(cfg: LossConfig) -> tuple:
@@ -532,7 +594,14 @@ def _options(cfg: LossConfig) -> tuple:
     return batch_options_key(cfg.compiler_options)
 
 
+def _n_devices(cfg: LossConfig) -> int:
+    return min(cfg.host_devices, jax.device_count())
+
+
 def _lm_jacobian(theta, gmap, batch, cfg):
+    n = _n_devices(cfg)
+    if n > 1:
+        return _jitted(_options(cfg))["jacobian_split"](theta, gmap, batch, cfg, n)
     return _jitted(_options(cfg))["jacobian"](theta, gmap, batch, cfg)
 
 
@@ -545,6 +614,9 @@ def _loss_and_grad(theta, gmap, batch, cfg, gradient_window=None):
 
 
 def _population_loss(thetas, gmap, batch, cfg):
+    n = _n_devices(cfg)
+    if n > 1:
+        return _jitted(_options(cfg))["population_split"](thetas, gmap, batch, cfg, n)
     return _jitted(_options(cfg))["population"](thetas, gmap, batch, cfg)
 
 

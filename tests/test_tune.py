@@ -552,3 +552,55 @@ def test_quiet_pumps_search_finds_a_known_minimum_and_holds_n_ts():
     assert taus[0] == 1.0 and taus[1] == taus[2] == 0.2  # surge is not searched; lateral untouched
     np.testing.assert_allclose(np.asarray(g.D), np.asarray(base.D), rtol=1e-6)
     assert value < history[0]["score"]
+
+
+_SPLIT_SCRIPT = r"""
+import dataclasses, json, sys
+import jax, jax.numpy as jnp, numpy as np
+from jaxauv import io
+from jaxauv.tune import _jitted, _lm_jacobian, _options, _population_loss, problem_from_spec
+assert jax.device_count() == 2, jax.devices()
+full = io.load_tuning(sys.argv[1])
+spec = full._replace(plants=full.plants[:1], seeds=(0,), horizon_ticks=20)
+gmap, train, _ = problem_from_spec(spec._replace(axes=("pitch", "yaw")), io.load_gains(sys.argv[2]))
+th = gmap.theta0()
+one = spec.loss
+two = dataclasses.replace(one, host_devices=2)
+r1, j1 = _lm_jacobian(th, gmap, train, one)
+r2, j2 = _lm_jacobian(th, gmap, train, two)
+fns = _jitted(_options(two))
+hlo = fns["jacobian_split"].lower(th, gmap, train, two, 2).compile().compiled.as_text()
+thetas = jnp.stack([th, th + 0.3, th - 0.3])  # 3 over 2 devices: one padded row
+p1, p2 = _population_loss(thetas, gmap, train, one), _population_loss(thetas, gmap, train, two)
+print(json.dumps({"r": [np.asarray(r1).tolist(), np.asarray(r2).tolist()],
+                  "j": [np.asarray(j1).tolist(), np.asarray(j2).tolist()],
+                  "p": [np.asarray(p1).tolist(), np.asarray(p2).tolist()],
+                  "partitions": "num_partitions=2" in hlo}))
+"""
+
+
+def test_jacobian_and_population_split_over_two_host_devices_keep_their_values():
+    """``LossConfig.host_devices = 2`` computes the Jacobian's tangents and the CMA-ES population in
+    halves on two XLA CPU devices (one program, 2 partitions): the same residuals, Jacobian and
+    population losses as one device, an odd population (padded) included."""
+    import json
+    import os
+    import subprocess
+    import sys
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") +
+                                      " --xla_force_host_platform_device_count=2").strip(),
+               PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    out = subprocess.run([sys.executable, "-c", _SPLIT_SCRIPT, str(root / "experiments" / "scenarios" / "table10.toml"),
+                          HAND], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["partitions"]
+    r1, r2 = (np.asarray(x) for x in got["r"])
+    j1, j2 = (np.asarray(x) for x in got["j"])
+    assert j1.shape == (r1.size, 8) and np.all(np.abs(j1).max(axis=0) > 0)  # every gain acts
+    np.testing.assert_allclose(r2, r1, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(j2, j1, rtol=1e-4, atol=1e-6 * np.abs(j1).max())
+    p1, p2 = (np.asarray(x) for x in got["p"])
+    assert p1.shape == (3,) and np.ptp(p1) > 1e-3 * p1.max()
+    np.testing.assert_allclose(p2, p1, rtol=1e-5)
