@@ -2,7 +2,7 @@
 
     python experiments/bench_derivatives.py [--axes all|pitch,yaw] [--repeats 5] [--layouts before,after]
         [--derivatives forward,reverse,jacfwd,split,population,population_split] [--tangents 1,5,10,20]
-        [--host-devices 2]
+        [--host-devices 2]   (split and population_split need it)
 
 The batch of tune_compare.py (table10 on the nominal paper vehicle, sensors
 on, smooth logic, seeds 0 and 1: 6 members).  For each rollout layout of the
@@ -34,7 +34,7 @@ def _host_devices(argv) -> int:
     for i, a in enumerate(argv):
         if a.startswith("--host-devices"):
             return int(a.split("=", 1)[1] if "=" in a else argv[i + 1])
-    return 2
+    return 1  # one device unless asked: the single-device rows are then as before
 
 
 _N_HOST = _host_devices(sys.argv[1:])
@@ -77,7 +77,7 @@ def main():
     ap.add_argument("--derivatives", default="forward,reverse,jacfwd",
                     help="comma list of what to time (forward is always timed: the ratios need it)")
     ap.add_argument("--tangents", default="", help="comma list of jvp widths k to time (first k unit tangents)")
-    ap.add_argument("--host-devices", type=int, default=_N_HOST, help="XLA CPU devices for split (default 2)")
+    ap.add_argument("--host-devices", type=int, default=_N_HOST, help="XLA CPU devices for split and population_split (default 1: those two need 2)")
     ap.add_argument("--popsize", type=int, default=12, help="CMA-ES population for population(_split)")
     args = ap.parse_args()
     which = set(args.derivatives.split(","))

@@ -177,7 +177,8 @@ class LossConfig:
             raise ValueError(f"tuning.margin must lie in (0, 1], got {self.margin}")
         if not self.width > 0:
             raise ValueError(f"tuning.width must be > 0, got {self.width}")
-        if not (isinstance(self.host_devices, int) and self.host_devices >= 1):
+        if not (isinstance(self.host_devices, int) and not isinstance(self.host_devices, bool)
+                and self.host_devices >= 1):
             raise ValueError(f"host_devices must be an integer >= 1, got {self.host_devices!r}")
         for k in ("effort_weight", "tracking_weight", "envelope_weight", "hinge_weight", "wall_weight",
                   "hold_weight", "pump_weight"):
@@ -551,7 +552,7 @@ def _split_over_devices(fn, rows, args, n_devices):
 
 
 def _residuals_and_jacobian_split(theta, gmap, batch, cfg, n_devices):
-    # the tangents split over the devices, each device paying the primal once (1/20 of its work)
+    # the tangents split over the devices; each device pays the primal once more (jvp: primal and tangents)
     _TRACES["loss"] += 1
     eye = jnp.eye(theta.shape[0], dtype=theta.dtype)
     r, jt = _split_over_devices(lambda tans, th, gm, b: _residuals_and_jvps(th, tans, gm, b, cfg),
@@ -560,8 +561,8 @@ def _residuals_and_jacobian_split(theta, gmap, batch, cfg, n_devices):
 
 
 def _population_split(thetas, gmap, batch, cfg, n_devices):
-    # each device's part of the population skips the wall on its own members' clearance: same values
-    # (the skipped smooth contact is below 1e-15 N) and no collective between the devices
+    # each device decides the wall skip over its own part of the population: same values (the skipped
+    # smooth contact is below 1e-15 N) and no collective between the devices
     out = _split_over_devices(lambda part, gm, b: _population(part, gm, b, cfg), thetas, (gmap, batch),
                               n_devices)
     return out.reshape(-1)[:thetas.shape[0]]

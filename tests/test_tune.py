@@ -558,35 +558,41 @@ _SPLIT_SCRIPT = r"""
 import dataclasses, json, sys
 import jax, jax.numpy as jnp, numpy as np
 from jaxauv import io
-from jaxauv.tune import _jitted, _lm_jacobian, _options, _population_loss, problem_from_spec
+from jaxauv.tune import _SPLIT, _lm_jacobian, _population_loss, _split_over_devices, problem_from_spec
 assert jax.device_count() == 2, jax.devices()
 full = io.load_tuning(sys.argv[1])
-spec = full._replace(plants=full.plants[:1], seeds=(0,), horizon_ticks=20)
+# perfect sensing (a small program to compile): the split does not depend on what the rollout holds
+cases = [(n, dataclasses.replace(s, sensors=None), t) for n, s, t in full.cases]
+spec = full._replace(cases=cases, plants=full.plants[:1], seeds=(0,), horizon_ticks=20)
 gmap, train, _ = problem_from_spec(spec._replace(axes=("pitch", "yaw")), io.load_gains(sys.argv[2]))
 th = gmap.theta0()
 one = spec.loss
 two = dataclasses.replace(one, host_devices=2)
 r1, j1 = _lm_jacobian(th, gmap, train, one)
 r2, j2 = _lm_jacobian(th, gmap, train, two)
-fns = _jitted(_options(two))
-hlo = fns["jacobian_split"].lower(th, gmap, train, two, 2).compile().compiled.as_text()
 thetas = jnp.stack([th, th + 0.3, th - 0.3])  # 3 over 2 devices: one padded row
 p1, p2 = _population_loss(thetas, gmap, train, one), _population_loss(thetas, gmap, train, two)
+# which device computed which row: 5 rows over 2 devices are 3 + 2 (one padded)
+where = jax.jit(lambda rows: _split_over_devices(
+    lambda part: jnp.full(part.shape[:1], jax.lax.axis_index(_SPLIT)), rows, (), 2))(jnp.zeros((5, 1)))
 print(json.dumps({"r": [np.asarray(r1).tolist(), np.asarray(r2).tolist()],
                   "j": [np.asarray(j1).tolist(), np.asarray(j2).tolist()],
                   "p": [np.asarray(p1).tolist(), np.asarray(p2).tolist()],
-                  "partitions": "num_partitions=2" in hlo}))
+                  "where": np.asarray(where).ravel().tolist()}))
 """
 
 
 def test_jacobian_and_population_split_over_two_host_devices_keep_their_values():
     """``LossConfig.host_devices = 2`` computes the Jacobian's tangents and the CMA-ES population in
-    halves on two XLA CPU devices (one program, 2 partitions): the same residuals, Jacobian and
-    population losses as one device, an odd population (padded) included."""
+    halves on two XLA CPU devices: the same residuals, Jacobian and population losses as one
+    device, an odd population (padded) included; each device gets its own rows, in order."""
     import json
     import os
     import subprocess
     import sys
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="host_devices"):
+            LossConfig(host_devices=bad)
     root = __import__("pathlib").Path(__file__).resolve().parents[1]
     env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") +
                                       " --xla_force_host_platform_device_count=2").strip(),
@@ -595,7 +601,7 @@ def test_jacobian_and_population_split_over_two_host_devices_keep_their_values()
                           HAND], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])
-    assert got["partitions"]
+    assert got["where"] == [0, 0, 0, 1, 1, 1]  # the rows in order, 3 per device, the last padded
     r1, r2 = (np.asarray(x) for x in got["r"])
     j1, j2 = (np.asarray(x) for x in got["j"])
     assert j1.shape == (r1.size, 8) and np.all(np.abs(j1).max(axis=0) > 0)  # every gain acts
