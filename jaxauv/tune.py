@@ -166,8 +166,9 @@ class LossConfig:
     host_devices: int = 1
     """Split the Jacobian's tangents and the CMA-ES population over this many XLA devices
     (on a CPU, ``--xla_force_host_platform_device_count``: one per core); fewer if fewer exist.
-    Same values: each device runs the same per-vehicle program on its share.  Measured no faster
-    on the 2-core machine: XLA:CPU ran the halves one after the other (docs/model.md §13)."""
+    Same values: each device runs the same per-vehicle program on its share.  On the 2-core
+    machine the split Jacobian measured no faster (XLA:CPU ran its halves one after the other),
+    the split population 1.5-1.65x faster in the CMA-ES race (docs/model.md §13)."""
 
     def __post_init__(self):
         if self.aggregate not in ("mean", "cvar", "max"):
