@@ -167,8 +167,8 @@ class LossConfig:
     """Split the Jacobian's tangents and the CMA-ES population over this many XLA devices
     (on a CPU, ``--xla_force_host_platform_device_count``: one per core); fewer if fewer exist.
     Same values: each device runs the same per-vehicle program on its share.  On the 2-core
-    machine the split Jacobian measured no faster (XLA:CPU ran its halves one after the other),
-    the split population 1.5-1.65x faster in the CMA-ES race (docs/model.md §13)."""
+    machine neither split measured more than 1.15x faster: XLA:CPU ran the halves one after the
+    other (docs/model.md §13), so the default is one device."""
 
     def __post_init__(self):
         if self.aggregate not in ("mean", "cvar", "max"):
