@@ -552,29 +552,31 @@ def test_quiet_pumps_search_finds_a_known_minimum_and_holds_n_ts():
 
 
 _SPLIT_SCRIPT = r"""
-import dataclasses, json, sys
+import json
 import jax, jax.numpy as jnp, numpy as np
-from jaxauv import io
-from jaxauv.tune import _SPLIT, _lm_jacobian, _population_loss, _split_over_devices, problem_from_spec
+from jaxauv import tune
+from jaxauv.tune import _SPLIT, LossConfig, _lm_jacobian, _population_loss, _split_over_devices
 assert jax.device_count() == 2, jax.devices()
-full = io.load_tuning(sys.argv[1])
-# perfect sensing (a small program to compile): the split does not depend on what the rollout holds
-cases = [(n, dataclasses.replace(s, sensors=None), t) for n, s, t in full.cases]
-spec = full._replace(cases=cases, plants=full.plants[:1], seeds=(0,), horizon_ticks=20)
-gmap, train, _ = problem_from_spec(spec._replace(axes=("pitch", "yaw")), io.load_gains(sys.argv[2]))
-th = gmap.theta0()
-one = spec.loss
-two = dataclasses.replace(one, host_devices=2)
-r1, j1 = _lm_jacobian(th, gmap, train, one)
-r2, j2 = _lm_jacobian(th, gmap, train, two)
+# the split's own arithmetic (padding, order, the reshapes back) on stand-ins for the rollout's residuals
+# and population loss, so the two-device programs are small to compile; what a device computes on its share
+# is the one-device program itself
+w = jnp.arange(1.0, 6.0)
+tune.batch_residuals = lambda th, gmap, batch, cfg: jnp.concatenate(
+    [jnp.sin(th) * w, th[:3] ** 2, jnp.sum(th)[None] ** 3])
+tune._population = lambda thetas, gmap, batch, cfg: jnp.sum(jnp.cos(thetas) * w, axis=-1) + thetas[:, 0] ** 3
+th = jnp.array([0.3, -0.2, 0.5, 0.1, -0.4])  # 5 tangents over 2 devices: 3 + 2, one padded
+one, two = LossConfig(), LossConfig(host_devices=2)
+r1, j1 = _lm_jacobian(th, None, None, one)
+r2, j2 = _lm_jacobian(th, None, None, two)
+direct = jax.jacfwd(lambda t: tune.batch_residuals(t, None, None, None))(th)
 thetas = jnp.stack([th, th + 0.3, th - 0.3])  # 3 over 2 devices: one padded row
-p1, p2 = _population_loss(thetas, gmap, train, one), _population_loss(thetas, gmap, train, two)
-# which device computed which row: 5 rows over 2 devices are 3 + 2 (one padded)
+p1, p2 = _population_loss(thetas, None, None, one), _population_loss(thetas, None, None, two)
 where = jax.jit(lambda rows: _split_over_devices(
     lambda part: jnp.full(part.shape[:1], jax.lax.axis_index(_SPLIT)), rows, (), 2))(jnp.zeros((5, 1)))
 print(json.dumps({"r": [np.asarray(r1).tolist(), np.asarray(r2).tolist()],
-                  "j": [np.asarray(j1).tolist(), np.asarray(j2).tolist()],
-                  "p": [np.asarray(p1).tolist(), np.asarray(p2).tolist()],
+                  "j": [np.asarray(j1).tolist(), np.asarray(j2).tolist(), np.asarray(direct).tolist()],
+                  "p": [np.asarray(p1).tolist(), np.asarray(p2).tolist(),
+                        np.asarray(tune._population(thetas, None, None, None)).tolist()],
                   "where": np.asarray(where).ravel().tolist()}))
 """
 
@@ -582,7 +584,8 @@ print(json.dumps({"r": [np.asarray(r1).tolist(), np.asarray(r2).tolist()],
 def test_jacobian_and_population_split_over_two_host_devices_keep_their_values():
     """``LossConfig.host_devices = 2`` computes the Jacobian's tangents and the CMA-ES population in
     halves on two XLA CPU devices: the same residuals, Jacobian and population losses as one
-    device, an odd population (padded) included; each device gets its own rows, in order."""
+    device and as jax.jacfwd, an odd count of tangents and of candidates (padded) included; each device
+    gets its own rows, in order."""
     import json
     import os
     import subprocess
@@ -594,16 +597,18 @@ def test_jacobian_and_population_split_over_two_host_devices_keep_their_values()
     env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") +
                                       " --xla_force_host_platform_device_count=2").strip(),
                PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    out = subprocess.run([sys.executable, "-c", _SPLIT_SCRIPT, str(root / "experiments" / "scenarios" / "table10.toml"),
-                          HAND], env=env, capture_output=True, text=True, timeout=300)
+    out = subprocess.run([sys.executable, "-c", _SPLIT_SCRIPT], env=env, capture_output=True, text=True,
+                         timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])
     assert got["where"] == [0, 0, 0, 1, 1, 1]  # the rows in order, 3 per device, the last padded
     r1, r2 = (np.asarray(x) for x in got["r"])
-    j1, j2 = (np.asarray(x) for x in got["j"])
-    assert j1.shape == (r1.size, 8) and np.all(np.abs(j1).max(axis=0) > 0)  # every gain acts
-    np.testing.assert_allclose(r2, r1, rtol=1e-5, atol=1e-7)
-    np.testing.assert_allclose(j2, j1, rtol=1e-4, atol=1e-6 * np.abs(j1).max())
-    p1, p2 = (np.asarray(x) for x in got["p"])
-    assert p1.shape == (3,) and np.ptp(p1) > 1e-3 * p1.max()
-    np.testing.assert_allclose(p2, p1, rtol=1e-5)
+    j1, j2, direct = (np.asarray(x) for x in got["j"])
+    assert j1.shape == (r1.size, 5) == (9, 5)
+    np.testing.assert_allclose(j1, direct, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(r2, r1, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(j2, j1, rtol=1e-6, atol=1e-7)
+    p1, p2, p_direct = (np.asarray(x) for x in got["p"])
+    assert p1.shape == (3,) and np.ptp(p1) > 1e-3
+    np.testing.assert_allclose(p1, p_direct, rtol=1e-6)
+    np.testing.assert_allclose(p2, p1, rtol=1e-6)
