@@ -3,6 +3,7 @@
     python experiments/bench_derivatives.py [--axes all|pitch,yaw] [--repeats 5] [--layouts before,after]
         [--derivatives forward,reverse,jacfwd,split,population,population_split] [--tangents 1,5,10,20]
         [--host-devices 2]   (split and population_split need it)
+        [--hlo-stats 2]      (op counts of the compiled primal and of the jvp along 2 tangents)
 
 The batch of tune_compare.py (table10 on the nominal paper vehicle, sensors
 on, smooth logic, seeds 0 and 1: 6 members).  For each rollout layout of the
@@ -18,7 +19,10 @@ after compilation.  ``split`` is the jacfwd with its tangents split over
 ``population_split`` time CMA-ES's population call (``--popsize``) on one
 device and split the same way.  ``--tangents 1,5,10,20`` times the residuals'
 jvps along the first k unit tangents (how a Jacobian's cost grows with its
-width).  Prints JSON.
+width).  ``--hlo-stats K`` counts the kernels (fusions) and the ops the
+tangent program adds: the compiled HLO of the forward residuals against that of
+their jvp along K tangents (the StableHLO before optimisation in brackets),
+with XLA's flop and byte estimates.  Prints JSON.
 """
 
 import argparse
@@ -26,6 +30,7 @@ import dataclasses
 import json
 import os
 import sys
+import re
 import time
 
 
@@ -69,6 +74,27 @@ def median_seconds(fn, repeats):
     return float(np.median(times)), compile_s
 
 
+HLO_OPS = ("fusion", "copy", "transpose", "select", "broadcast", "dynamic-slice", "dynamic-update-slice",
+           "gather", "scatter", "sort")
+
+
+def hlo_stats(jitted, *args) -> dict:
+    """Op counts of one compiled program (optimised HLO, and the StableHLO it came from) and XLA's cost estimate."""
+    lowered = jitted.lower(*args)
+    compiled = lowered.compile()
+    compiled = getattr(compiled, "compiled", compiled)  # equinox's wrapper holds jax's
+    hlo, stable = compiled.as_text(), lowered.as_text()
+    out = {op: len(re.findall(rf"= \S+ {re.escape(op)}\(", hlo)) for op in HLO_OPS}
+    stable_names = {"transpose": "transpose", "select": "select", "broadcast": "broadcast_in_dim"}
+    for op, name in stable_names.items():
+        out[f"{op}_stablehlo"] = len(re.findall(rf"stablehlo\.{name}\b", stable))
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    out["flops"] = float(cost.get("flops", float("nan")))
+    out["bytes_accessed"] = float(cost.get("bytes accessed", float("nan")))
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--axes", default="all", help="free axes: all (20 gains) or a comma list, e.g. pitch,yaw")
@@ -79,6 +105,8 @@ def main():
     ap.add_argument("--tangents", default="", help="comma list of jvp widths k to time (first k unit tangents)")
     ap.add_argument("--host-devices", type=int, default=_N_HOST, help="XLA CPU devices for split and population_split (default 1: those two need 2)")
     ap.add_argument("--popsize", type=int, default=12, help="CMA-ES population for population(_split)")
+    ap.add_argument("--hlo-stats", type=int, default=0, metavar="K",
+                    help="op counts of the compiled forward and of its jvp along K tangents (0: none)")
     args = ap.parse_args()
     which = set(args.derivatives.split(","))
     known = {"forward", "reverse", "jacfwd", "split", "population", "population_split"}
@@ -123,6 +151,10 @@ def main():
             row[f"jvp{k}_s"], row[f"jvp{k}_compile_s"] = median_seconds(
                 lambda: fns["jvps"](th, tans, gmap, train, cfg), args.repeats)
             row[f"jvp{k}_over_forward"] = row[f"jvp{k}_s"] / row["forward_s"]
+        if args.hlo_stats:
+            tans = jnp.eye(gmap.size, dtype=th.dtype)[:args.hlo_stats]
+            row["hlo_forward"] = hlo_stats(fns["residuals"], th, gmap, train, cfg)
+            row[f"hlo_jvp{args.hlo_stats}"] = hlo_stats(fns["jvps"], th, tans, gmap, train, cfg)
         out[name] = row
         print(json.dumps({name: row}), flush=True)
     print(json.dumps(out))
