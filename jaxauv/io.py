@@ -116,12 +116,28 @@ def _vector(path, where, value, n):
     return [_number(path, f"{where}[{i}]", x) for i, x in enumerate(value)]
 
 
-def read_toml(path) -> dict:
+def read_text(path) -> str:
+    """A UTF-8 text file's contents; every way it cannot be read is a one-line :class:`ConfigError`
+    (a directory, no permission or a binary file would otherwise surface as a traceback)."""
     try:
         with open(path, "rb") as fh:
-            return tomllib.load(fh)
+            data = fh.read()
     except FileNotFoundError:
         raise ConfigError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a file") from None
+    except OSError as exc:  # permissions, a broken link, ...
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a UTF-8 text file (byte {exc.start}: {data[exc.start:exc.start + 1]!r}); "
+                          f"is it the right file?") from None
+
+
+def read_toml(path) -> dict:
+    try:
+        return tomllib.loads(read_text(path))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: malformed TOML: {exc}") from None
 
@@ -434,11 +450,7 @@ def gains_from_dict(path, doc) -> Gains:
 
 def load_gains(path) -> Gains:
     """Gains from a JSON file ``{"surge": {"P":..,"I":..,"D":..,"N":..}, ...}``."""
-    try:
-        with open(path) as fh:
-            text = fh.read()
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: file not found") from None
+    text = read_text(path)
     if not text.strip():
         raise ConfigError(f"{path}: empty file; to use the recommended gains, leave out --gains")
     try:
@@ -573,11 +585,7 @@ def read_trajectory_csv(path) -> dict[str, np.ndarray]:
     Errors name the file, the row (line number in the file) and the column.
     """
     meta, header, rows, first = {}, None, [], 0
-    try:
-        with open(path) as fh:
-            lines = fh.read().splitlines()
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: file not found") from None
+    lines = read_text(path).splitlines()
     for number, line in enumerate(lines, start=1):
         if header is None and line.startswith("#"):
             key, _, value = line[1:].partition("=")

@@ -77,15 +77,9 @@ class StudySpec:
 
 
 def spec_from_files(scenario_path, spread_path, gains, n_base, chunk, dtype="float32") -> StudySpec:
-    from ..io import ConfigError
+    from ..io import ConfigError, read_text
 
-    texts = []
-    for p in (scenario_path, spread_path):
-        try:
-            with open(p) as fh:
-                texts.append(fh.read())
-        except FileNotFoundError:
-            raise ConfigError(f"{p}: file not found") from None
+    texts = [read_text(p) for p in (scenario_path, spread_path)]
     if n_base < 1:
         raise ConfigError(f"--samples: expected an integer >= 1, got {n_base}")
     if chunk < 1:
