@@ -127,6 +127,7 @@ def cmd_evaluate(args):
 def _gains(name, period):
     """Gains named on the command line (a JSON file, 'paper' or 'recommended'), checked for N Ts."""
     from . import io
+    from ._util import decimal_period
     from .pid import check_filter
 
     if name in (None, "recommended"):
@@ -138,6 +139,9 @@ def _gains(name, period):
                              f"(choose {' or '.join(BUILTIN_GAINS)}, or give a gains JSON file)")
     else:
         gains = io.load_gains(name)
+    # the period as the file wrote it: the run's float32 Ts (0.01 * 10 = 0.099999994) would let N Ts = 2,
+    # the filter's marginally stable pole, through
+    period = float(decimal_period(period))
     try:
         check_filter(gains, period)
     except ValueError as exc:

@@ -445,6 +445,9 @@ def gains_from_dict(path, doc) -> Gains:
             if key not in body:
                 raise ConfigError(f"{path}: {axis}.{key}: missing gain")
             table[axis][key] = _number(path, f"{axis}.{key}", body[key], positive=(key == "N"))
+            if key == "N" and np.float32(table[axis][key]) == 0:  # the run would see N = 0
+                raise ConfigError(f"{path}: {axis}.N: {table[axis][key]:g} underflows float32, the run's float "
+                                  f"type, to 0 (N must be > 0)")
     return Gains.from_dict(table)
 
 

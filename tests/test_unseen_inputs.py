@@ -40,3 +40,32 @@ def test_unreadable_files_are_one_line_errors_naming_that_file(tmp_path, capsys,
         # the message names the unreadable file, never the scenario beside it
         assert code == 2 and fragment in err, (argv, err)
     assert not out.exists()
+
+
+# ------------------------------------------------------------ gains at the edges of their range
+
+def _gains_file(tmp_path, axis, key, value):
+    import json
+
+    from jaxauv import io
+
+    table = io.recommended_gains().to_dict()
+    table[axis][key] = value
+    path = tmp_path / f"g_{axis}_{key}.json"
+    path.write_text(json.dumps(table))
+    return path
+
+
+@pytest.mark.parametrize("value,fragment", [
+    (20.0, "N*Ts"),  # N Ts = 2 exactly at the file's 0.1 s: the float32 period 0.099999994 let it through
+    (1e-300, "pitch.N: 1e-300 underflows float32"),  # positive in the file, 0 in the run
+])
+def test_derivative_filter_at_its_limits_is_refused(tmp_path, capsys, value, fragment):
+    scenario = tmp_path / "s.toml"
+    scenario.write_text("[simulation]\nduration_s = 0.1\ndt_s = 0.01\ncontrol_period_s = 0.1\n")
+    gains = _gains_file(tmp_path, "pitch", "N", value)
+    code, err = _error(capsys, ["evaluate", "--scenario", str(scenario), "--gains", str(gains)])
+    assert code == 2 and str(gains) in err and fragment in err
+    # just inside the limit still runs: 19.9 * 0.1 = 1.99
+    assert cli.main(["evaluate", "--json", "--scenario", str(scenario),
+                     "--gains", str(_gains_file(tmp_path, "pitch", "N", 19.9))]) == 0
