@@ -17,6 +17,31 @@ AXIS_UNITS = {"surge": ("mps", 1.0), "sway": ("m", 1.0), "heave": ("m", 1.0),
 STEP_TOL = 1e-9
 
 
+def step_tolerance(dtype, *values) -> float:
+    """The smallest step [SI] an axis can have in a run of ``dtype`` from/to ``values``: a step below the
+    run's rounding is none (a float32 2 pi less a float64 one is 1.7e-7 rad)."""
+    return max(STEP_TOL, 4.0 * float(np.finfo(dtype).eps) * max([1.0] + [abs(float(v)) for v in values]))
+
+
+def step_final(axis: str, y0, yf):
+    """The final value an axis's step is measured against, SI: the setpoint, except in yaw, where the
+    controller wraps its error to [-pi, pi] and so turns the short way: ``y0 + wrap(yf - y0)`` (a
+    heading of -170 deg from 170 deg is a 20 deg step to 190 deg, a 720 deg setpoint no step at all).
+    Works on NumPy values and on traced ones."""
+    if axis != "yaw":
+        return yf
+    import jax
+
+    from ._util import wrap_angle
+
+    # written as yf plus the whole turns removed, so a step under half a turn keeps yf's bits
+    if isinstance(y0, jax.Array) or isinstance(yf, jax.Array):
+        d = yf - y0
+        return yf + (wrap_angle(d) - d)
+    d = np.float64(yf) - np.float64(y0)  # float64 at the edges (jnp would round it to float32)
+    return np.float64(yf) - 2.0 * np.pi * np.round(d / (2.0 * np.pi))
+
+
 def axis_signal(traj, axis: str) -> np.ndarray:
     """The true (plant) signal an axis controls, SI: u, y, z, theta, psi."""
     field, i = AXIS_STATE[AXES.index(axis)]  # the same mapping perfect sensing uses
@@ -46,8 +71,9 @@ def trajectory_metrics(traj, band_pct: float = 2.0) -> dict:
     its unit (:func:`metric_names` lists the keys of an axis).
 
     Measured on the plant's true state against the final setpoint, relative to
-    the step from the initial value; an axis whose setpoint equals its initial
-    value has no step and gives ``None``.  Never-settled is ``None`` in JSON
+    the step from the initial value (in yaw the short way round, as the
+    controller turns: :func:`step_final`); an axis whose setpoint equals its
+    initial value has no step and gives ``None``.  Never-settled is ``None`` in JSON
     (NaN inside), never a made-up number.
     """
     t = sample_times(traj)
@@ -55,8 +81,9 @@ def trajectory_metrics(traj, band_pct: float = 2.0) -> dict:
     out: dict = {}
     for k, axis in enumerate(AXES):
         y = axis_signal(traj, axis).astype(np.float64)
-        y0, yf = y[0], sp[-1, k]
-        if abs(yf - y0) <= STEP_TOL:
+        y0 = y[0]
+        yf = float(np.asarray(step_final(axis, y0, sp[-1, k])))
+        if abs(yf - y0) <= step_tolerance(np.asarray(traj.eta).dtype, sp[-1, k], y0):
             out[axis] = None
             continue
         scale = AXIS_UNITS[axis][1]

@@ -69,3 +69,65 @@ def test_derivative_filter_at_its_limits_is_refused(tmp_path, capsys, value, fra
     # just inside the limit still runs: 19.9 * 0.1 = 1.99
     assert cli.main(["evaluate", "--json", "--scenario", str(scenario),
                      "--gains", str(_gains_file(tmp_path, "pitch", "N", 19.9))]) == 0
+
+
+# ------------------------------------------------------------ headings across +-180 deg
+
+def _turn(start_deg, end_deg, setpoint_deg, n=200, period=0.1):
+    """A synthetic record: yaw goes first-order from start to end (deg), setpoint as the file wrote it."""
+    import types
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    t = np.arange(n) * period
+    yaw = np.radians(start_deg + (end_deg - start_deg) * (1.0 - np.exp(-t / 1.5)))
+    eta = np.zeros((n, 6))
+    eta[:, 5] = yaw
+    sp = np.zeros((n, 5))
+    sp[:, 4] = np.radians(setpoint_deg)
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    return types.SimpleNamespace(t=f(t), eta=f(eta), nu=f(np.zeros((n, 6))), setpoint=f(sp),
+                                 wall_clearance=f(np.full(n, 0.3)), contact_force=f(np.zeros(n)),
+                                 pump_flows=f(np.zeros((n, 7))), fix_valid=jnp.ones(n, bool),
+                                 faults=jnp.zeros((), jnp.int32))
+
+
+def test_yaw_metrics_follow_the_short_turn_the_controller_makes(tmp_path):
+    """From 170 deg to a -170 deg setpoint the controller (its yaw error wrapped to +-180) turns 20 deg to
+    190 deg; the metrics measured a -340 deg step that never rose (error -360 deg)."""
+    import numpy as np
+
+    from jaxauv.evaluate import trajectory_metrics
+    from jaxauv.metrics import step_info
+
+    traj = _turn(170.0, 190.0, -170.0)
+    got = trajectory_metrics(traj)["yaw"]
+    ref = step_info(np.asarray(traj.t, np.float64), np.degrees(np.asarray(traj.eta[:, 5], np.float64)), 170.0, 190.0)
+    assert got["settling_time_s"] == pytest.approx(float(ref.settling_time), abs=1e-4)
+    assert got["rise_time_s"] == pytest.approx(float(ref.rise_time), abs=1e-4)
+    # the analytic first order: 90 % at 1.5 ln 10 s, 10 % at 1.5 ln(10/9) s
+    assert got["rise_time_s"] == pytest.approx(1.5 * np.log(9.0), abs=0.02)
+    assert abs(got["steady_state_error_deg"]) < 0.01
+    # a setpoint a whole turn away from the start is no step at all
+    assert trajectory_metrics(_turn(0.0, 0.0, 360.0))["yaw"] is None
+
+    # the robustness study measures the same way (its chunk metrics, on the same record, uncompiled)
+    from jaxauv.io import recommended_gains
+    from jaxauv.robustness.study import Study, spec_from_files
+
+    scenario = tmp_path / "s.toml"
+    scenario.write_text("[initial]\nyaw_deg = 170.0\n[setpoint]\nyaw_deg = -170.0\n[sensors]\nenabled = false\n"
+                        "[simulation]\nduration_s = 20.0\n")
+    spread = tmp_path / "u.toml"
+    spread.write_text("[vehicle.mass_kg]\ndistribution = \"uniform\"\npercent = 5\n")
+    study = Study(spec_from_files(scenario, spread, recommended_gains(), 2, 2))
+    assert study.stepped == ("yaw",) and study.env_lo[0] < 170.0 < 190.0 < study.env_hi[0]
+    metrics, _ = study._metrics(traj, None)
+    names = study.metric_names
+    assert float(metrics[names.index("yaw.settling_time_s")]) == pytest.approx(got["settling_time_s"], abs=1e-3)
+    assert abs(float(metrics[names.index("yaw.steady_state_error_deg")])) < 0.01
+    whole_turn = tmp_path / "whole_turn.toml"
+    whole_turn.write_text("[setpoint]\nyaw_deg = 360.0\npitch_deg = 5.0\n[simulation]\nduration_s = 5.0\n")
+    # a whole turn of yaw is no step for the study either
+    assert Study(spec_from_files(whole_turn, spread, recommended_gains(), 2, 2)).stepped == ("pitch",)

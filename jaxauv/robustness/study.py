@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._util import batch_compiler_options
-from ..evaluate import AXIS_UNITS
+from ..evaluate import AXIS_UNITS, step_final, step_tolerance
 from ..jets import AXES
 from ..metrics import step_info
 from ..simulate import rollout
@@ -129,9 +129,12 @@ class Study:
         sc = scenario
         self.period = float(np.asarray(sc.control_period))
         self.ticks = sc.ticks
-        sp = np.broadcast_to(np.asarray(sc.setpoint, np.float64), (sc.ticks, 5))[-1]
+        sp = np.broadcast_to(np.asarray(sc.setpoint, np.float64), (sc.ticks, 5))[-1].copy()
         start = np.array([0.0, *np.asarray(sc.eta0, np.float64)[[1, 2, 4, 5]]])
-        self.stepped = tuple(a for k, a in enumerate(AXES) if abs(sp[k] - start[k]) > 1e-9)
+        sp[4] = step_final("yaw", start[4], sp[4])  # the heading the controller turns to, the short way
+        raw = np.broadcast_to(np.asarray(sc.setpoint, np.float64), (sc.ticks, 5))[-1]
+        self.stepped = tuple(a for k, a in enumerate(AXES)
+                             if abs(sp[k] - start[k]) > step_tolerance(np.asarray(sc.setpoint).dtype, raw[k], start[k]))
         self.stride = max(1, -(-sc.ticks // ENVELOPE_TIMES))
         self.times = np.arange(0, sc.ticks, self.stride) * self.period
         scale = np.array([AXIS_UNITS[a][1] for a in AXES])
@@ -172,7 +175,8 @@ class Study:
         scale = jnp.asarray([AXIS_UNITS[a][1] for a in AXES], dtype)
         signals = jnp.stack([traj.nu[:, 0], traj.eta[:, 1], traj.eta[:, 2], traj.eta[:, 4], traj.eta[:, 5]],
                             axis=1) * scale
-        sp = traj.setpoint[-1] * scale
+        sp = traj.setpoint[-1]
+        sp = sp.at[4].set(step_final("yaw", traj.eta[0, 5], sp[4])) * scale  # as jaxauv evaluate measures it
         out = []
         for a in self.stepped:
             k = AXES.index(a)
