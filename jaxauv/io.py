@@ -62,6 +62,9 @@ PLAUSIBLE = {("vehicle", "mass_kg"): (0.1, 1000.0), ("vehicle", "length_m"): (0.
              ("environment", "current_mps"): (-2.0, 2.0), ("simulation", "duration_s"): (0.0, 86400.0),
              ("simulation", "dt_s"): (1e-5, 1.0), ("simulation", "control_period_s"): (1e-4, 10.0)}
 PIPE_LENGTHS = 4.0
+#: RK4 is stable on a first-order lag for dt up to 2.785 time constants (its real-axis limit); a pump lag
+#: shorter than dt_s / RK4_STABLE makes the run non-finite (measured: 0.004 s runs at dt 0.01 s, 0.0035 s does not).
+RK4_STABLE = 2.78
 _UNIT_SUFFIXES = ("_mps2", "_kg", "_m", "_m2", "_m3", "_mps", "_dps", "_deg", "_rad", "_s", "_ms", "_min", "_lps",
                   "_kgpm3", "_kgm2", "_mm", "_cm", "_ft", "_kn", "_h", "_lpm", "_m3ps")
 _CHOICES = {"logic": ("hard", "smooth"), "mixer": ("clip", "desaturate"), "actuation": ("thrust", "flow"),
@@ -213,6 +216,15 @@ def _count(path, where, value, minimum=1):
     return value
 
 
+def _drift(path, value):
+    """``[sensors] imu_drift_deg_per_sqrt_s``: three random-walk intensities, each >= 0."""
+    where = "[sensors] imu_drift_deg_per_sqrt_s"
+    drift = _vector(path, where, value, 3)
+    if min(drift) < 0:
+        raise ConfigError(f"{path}: {where}: a random-walk intensity must be >= 0, got {drift}")
+    return drift
+
+
 def sensors_from_table(path, t: dict, period: float, pipe_diameter: float, hull_radius: float | None,
                        given=frozenset()):
     """A :class:`~jaxauv.sensors.Sensors` from a [sensors] table, or None when disabled; and the seed.
@@ -254,8 +266,7 @@ def sensors_from_table(path, t: dict, period: float, pipe_diameter: float, hull_
               attitude_bias=[math.radians(x) for x in
                              _vector(path, "[sensors] imu_attitude_bias_deg", t["imu_attitude_bias_deg"], 3)],
               attitude_drift=(base.attitude_drift if t["imu_drift_deg_per_sqrt_s"] is None else
-                              [math.radians(x) for x in _vector(path, "[sensors] imu_drift_deg_per_sqrt_s",
-                                                                t["imu_drift_deg_per_sqrt_s"], 3)]),
+                              [math.radians(x) for x in _drift(path, t["imu_drift_deg_per_sqrt_s"])]),
               period=period, quantise=base.quantise,
               reset_samples=_count(path, "[sensors] imu_reset_samples", t["imu_reset_samples"]))
     if num("sonar_max_range_m", positive=True) <= pipe_diameter:
@@ -306,6 +317,12 @@ def _scenario_and_seed(path, doc: dict):
                           f"dt_s = {dt} s")
     if duration < period:
         raise ConfigError(f"{path}: [simulation] duration_s: {duration} s is shorter than one control period")
+    tau = float(np.asarray(vehicle.pumps.time_constant))
+    if dt > RK4_STABLE * tau:
+        key = "pump_time_constant_s" if "pump_time_constant_s" in doc.get("vehicle", {}) else None
+        raise ConfigError(f"{path}: {'[vehicle] pump_time_constant_s' if key else '[simulation] dt_s'}: the "
+                          f"{tau:g} s pump lag needs dt_s <= {RK4_STABLE * tau:.3g} s (RK4 is unstable beyond "
+                          f"dt = {RK4_STABLE:g} time constants; dt_s is {dt:g} s)")
     ini, sp, c = s["initial"], s["setpoint"], s["controller"]
     eta0 = [_number(path, f"[initial] {k}", ini[k]) for k in ("x_m", "y_m", "z_m")]
     eta0 += [math.radians(_number(path, f"[initial] {k}", ini[k])) for k in ("roll_deg", "pitch_deg", "yaw_deg")]
@@ -314,6 +331,8 @@ def _scenario_and_seed(path, doc: dict):
                 _number(path, "[setpoint] heave_m", sp["heave_m"]),
                 math.radians(_number(path, "[setpoint] pitch_deg", sp["pitch_deg"])),
                 math.radians(_number(path, "[setpoint] yaw_deg", sp["yaw_deg"]))]
+    _pitch_ok(path, "[setpoint]", setpoint[3])
+    _pitch_ok(path, "[initial]", eta0[4])
     for key, choices in _CHOICES.items():
         if c[key] not in choices:
             raise ConfigError(f"{path}: [controller] {key}: {c[key]!r} is not one of {', '.join(choices)}")
@@ -353,6 +372,14 @@ def _scenario_and_seed(path, doc: dict):
         derivative_from_rate=_derivative_from_rate(path, c, sensors),
     )
     return vehicle, scenario, seed
+
+
+def _pitch_ok(path, where, pitch):
+    """Pitch [rad] inside +-90 deg: the Euler-angle kinematics are singular there, and a pitch beyond it
+    is the same attitude as one inside with roll and yaw turned half a turn (no setpoint of this model)."""
+    if not abs(pitch) < math.pi / 2:
+        raise ConfigError(f"{path}: {where} pitch_deg: {math.degrees(pitch):g} deg is at or beyond +-90 deg, where "
+                          f"the Euler angles are singular (give a pitch between -90 and 90 deg)")
 
 
 def _derivative_from_rate(path, c, sensors):
@@ -740,6 +767,7 @@ def load_tuning(path) -> TuningSpec:
                 raise _unknown(path, where, k, _SETPOINT_KEYS + ("name", "current_mps", "targets"))
         vals = [_number(path, f"[{where}] {k}", c.get(k, sp_doc[k])) for k in _SETPOINT_KEYS]
         setpoint = vals[:3] + [math.radians(v) for v in vals[3:]]
+        _pitch_ok(path, f"[{where}]", setpoint[3])
         current = (np.asarray(scenario.current) if "current_mps" not in c
                    else _vector(path, f"[{where}] current_mps", c["current_mps"], 3))
         table, clr = merge_targets(default_targets,

@@ -207,7 +207,7 @@ def test_spearman_matches_scipy_and_sobol_indices_match_a_linear_model():
     np.testing.assert_allclose(spearman(x, y), [sps.spearmanr(x[ok, i], y[ok])[0] for i in range(3)], rtol=1e-12)
     sp = dataclasses.replace(_spread("[vehicle.bg_m]\ndistribution='uniform'\nlow=0.0\nhigh=1.0\n"
                                      "[vehicle.mass_kg]\ndistribution='uniform'\nlow=1.0\nhigh=2.0\n"
-                                     "[vehicle.rho_kgpm3]\ndistribution='uniform'\nlow=1.0\nhigh=2.0\n"),
+                                     "[vehicle.rho_kgpm3]\ndistribution='uniform'\nlow=990.0\nhigh=1010.0\n"),
                              sobol_indices=True)
     n = 2048
     u, *_ = sampling.design(sp, n, 0, sampling.total_runs(sp, n))

@@ -131,3 +131,57 @@ def test_yaw_metrics_follow_the_short_turn_the_controller_makes(tmp_path):
     whole_turn.write_text("[setpoint]\nyaw_deg = 360.0\npitch_deg = 5.0\n[simulation]\nduration_s = 5.0\n")
     # a whole turn of yaw is no step for the study either
     assert Study(spec_from_files(whole_turn, spread, recommended_gains(), 2, 2)).stepped == ("pitch",)
+
+
+# ------------------------------------------------------------ values the run cannot represent, refused by key
+
+@pytest.mark.parametrize("text,fragment", [
+    # a random walk of negative intensity: refused inside the IMU as 'imu.attitude_drift [rad/sqrt(s)]'
+    ("[sensors]\nimu_drift_deg_per_sqrt_s = [-0.01, 0.0, 0.0]\n",
+     "[sensors] imu_drift_deg_per_sqrt_s: a random-walk intensity must be >= 0"),
+    # inside the documented 0.001-60 s, but RK4 at dt 0.01 s is unstable below 0.0036 s: exit 3, non-finite
+    ("[vehicle]\npump_time_constant_s = 0.002\n", "[vehicle] pump_time_constant_s: the 0.002 s pump lag needs dt_s"),
+    ("[vehicle]\npump_time_constant_s = 0.01\n[simulation]\ndt_s = 0.05\ncontrol_period_s = 0.1\n",
+     "[vehicle] pump_time_constant_s: the 0.01 s pump lag needs dt_s <= 0.0278 s"),
+    # pitch beyond the Euler singularity ran silently (200 deg 'settled' nowhere)
+    ("[setpoint]\npitch_deg = 200.0\n", "[setpoint] pitch_deg: 200 deg is at or beyond +-90 deg"),
+    ("[initial]\npitch_deg = -90.0\n", "[initial] pitch_deg: -90 deg is at or beyond +-90 deg"),
+])
+def test_scenario_values_the_run_cannot_take_name_their_key(tmp_path, capsys, text, fragment):
+    path = tmp_path / "s.toml"
+    path.write_text("[simulation]\nduration_s = 0.2\n" + text if "[simulation]" not in text else text)
+    code, err = _error(capsys, ["evaluate", "--scenario", str(path)])
+    assert code == 2 and f"{path}: {fragment}" in err
+
+
+def test_tuning_cases_pitch_is_checked_too(tmp_path, capsys):
+    path = tmp_path / "t.toml"
+    path.write_text("[tuning]\ntune = [\"pitch\"]\n[targets.pitch]\novershoot_pct = 5.0\n"
+                    "[[cases]]\nname = \"flip\"\npitch_deg = 95.0\n")
+    code, err = _error(capsys, ["tune", "--scenario", str(path), "--out", str(tmp_path / "g.json")])
+    assert code == 2 and "[cases[0]] pitch_deg: 95 deg is at or beyond +-90 deg" in err
+    assert not (tmp_path / "g.json").exists()
+
+
+@pytest.mark.parametrize("text,fragment", [
+    # the scenario file refuses 5000 kg and 5 m/s; a spread reached them without a word
+    ("[vehicle.mass_kg]\ndistribution = 'uniform'\nlow = 0.01\nhigh = 5000.0\n",
+     "[vehicle.mass_kg]: every value must be within the scenario file's plausible 0.1 to 1000"),
+    ("[environment.current_mps]\ndistribution = 'uniform'\nlow = -5.0\nhigh = 5.0\n",
+     "[environment.current_mps]: every value must be within the scenario file's plausible -2 to 2"),
+    ("[initial.pitch_deg]\ndistribution = 'uniform'\nlow = -100.0\nhigh = 10.0\n",
+     "[initial.pitch_deg]: every value must be inside +-90 deg"),
+    # a pump lag the scenario's dt_s = 0.01 s cannot step: non-finite runs counted as failures
+    ("[vehicle.pump_time_constant_s]\ndistribution = 'uniform'\nlow = 0.002\nhigh = 0.3\n",
+     "[vehicle.pump_time_constant_s]: reaches 0.002 s, below the 0.0036 s"),
+])
+def test_spreads_stay_inside_what_a_scenario_may_hold(tmp_path, capsys, text, fragment):
+    scenario = tmp_path / "s.toml"
+    scenario.write_text("[setpoint]\nyaw_deg = 5.0\n[simulation]\nduration_s = 1.0\n")
+    spread = tmp_path / "u.toml"
+    spread.write_text(text)
+    out = tmp_path / "out"
+    code, err = _error(capsys, ["robustness", "--scenario", str(scenario), "--spread", str(spread),
+                                "--samples", "2", "--out", str(out)])
+    assert code == 2 and f"{spread}: {fragment}" in err
+    assert not out.exists()

@@ -52,7 +52,7 @@ import math
 
 import numpy as np
 
-from ..io import ConfigError, _SECTIONS, read_toml
+from ..io import PLAUSIBLE, ConfigError, _SECTIONS, read_toml
 from ..vehicle import TABLE_II_NAMES
 
 DISTRIBUTIONS = ("uniform", "normal", "log_uniform", "choice", "bernoulli")
@@ -282,11 +282,40 @@ def _quantity(path, name, body, nominal) -> Quantity:
         bad = ">= 0"
     elif name in _PROBABILITY and not (np.all(np.asarray(lo) >= 0) and np.all(np.asarray(hi) <= 1)):
         bad = "in [0, 1]"
+    section, key = name.split(".", 1)
+    if not bad and (section, key) in PLAUSIBLE:  # the scenario file's own bounds: a unit slip, not a vehicle
+        plo, phi = PLAUSIBLE[(section, key)]
+        if not (np.all(np.asarray(lo) >= plo) and np.all(np.asarray(hi) <= phi)):
+            bad = f"within the scenario file's plausible {plo:g} to {phi:g}"
+    if not bad and name == "initial.pitch_deg" and not (np.all(np.asarray(lo) > -90) and np.all(np.asarray(hi) < 90)):
+        bad = "inside +-90 deg (the Euler angles are singular there)"
     if bad:
         extra = f" (a normal is cut at mean +- {NORMAL_CUT:g} std)" if dist == "normal" else ""
         raise ConfigError(f"{path}: {where}: every value must be {bad}, the distribution reaches "
                           f"{np.asarray(lo).min():g}..{np.asarray(hi).max():g}{extra}")
     return q
+
+
+def support(q: Quantity) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) per element of the values a quantity can take, in its file unit."""
+    b = q.bounds()
+    if b is not None:
+        return b
+    if q.distribution == "choice":
+        return q.params["values"].min(0), q.params["values"].max(0)
+    return np.zeros(q.size), np.ones(q.size)
+
+
+def check_for_scenario(spread: Spread, scenario, scenario_path) -> None:
+    """What a spread may reach depends on the scenario too: a pump lag the plant step must resolve."""
+    from ..io import RK4_STABLE
+
+    q = spread.quantity("vehicle.pump_time_constant_s")
+    dt = float(np.asarray(scenario.dt))
+    if q is not None and float(np.min(support(q)[0])) * RK4_STABLE < dt:
+        raise ConfigError(f"{spread.path}: [vehicle.pump_time_constant_s]: reaches {float(np.min(support(q)[0])):g} s, "
+                          f"below the {dt / RK4_STABLE:.3g} s the scenario's dt_s = {dt:g} s resolves (RK4 is "
+                          f"unstable beyond dt = {RK4_STABLE:g} time constants; {scenario_path})")
 
 
 _DESIGN = {"method": "sobol", "seed": 0, "sobol_indices": False}

@@ -97,7 +97,7 @@ class Study:
         from ..io import ConfigError, _scenario_and_seed
         from ..pid import Gains
         from .perturb import check_sensors_needed
-        from .spread import scenario_nominal, spread_from_doc
+        from .spread import check_for_scenario, scenario_nominal, spread_from_doc
 
         self.spec = spec
         dtype = jnp.dtype(spec.dtype)
@@ -115,6 +115,7 @@ class Study:
         self.nominal_doc = scenario_nominal(sdoc)
         self.spread = spread_from_doc(spec.spread_path, udoc, self.nominal_doc)
         check_sensors_needed(self.spread, scenario, spec.scenario_path)
+        check_for_scenario(self.spread, scenario, spec.scenario_path)
         gains = Gains.from_dict(spec.gains)
         self.base = Base(vehicle=vehicle, scenario=scenario, gains=gains,
                          inertia_from_mass=sdoc.get("vehicle", {}).get("inertia_kgm2") is None, seed=seed)
