@@ -626,6 +626,16 @@ def read_trajectory_csv(path) -> dict[str, np.ndarray]:
             rows.append((number, line.split(",")))
     if header is None:
         raise ConfigError(f"{path}: no header row")
+    if len(header) == 1:
+        sep = next((c for c in (";", "\t", " ") if c in header[0].strip()), None)
+        if sep is not None:
+            raise ConfigError(f"{path}: row {first - 1}: columns separated by {sep!r}; a trajectory.csv separates "
+                              f"them by ','")
+    seen = set()
+    for name in header:
+        if name in seen:  # the later column would silently replace the earlier one
+            raise ConfigError(f"{path}: {name}: column appears twice in the header")
+        seen.add(name)
     data = np.empty((len(rows), len(header)))
     for i, (number, fields) in enumerate(rows):
         if len(fields) != len(header):

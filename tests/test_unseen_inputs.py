@@ -185,3 +185,28 @@ def test_spreads_stay_inside_what_a_scenario_may_hold(tmp_path, capsys, text, fr
                                 "--samples", "2", "--out", str(out)])
     assert code == 2 and f"{spread}: {fragment}" in err
     assert not out.exists()
+
+
+# ------------------------------------------------------------ logs for identify
+
+def _log_text(sep=",", extra=None):
+    from jaxauv.io import CSV_COLUMNS
+
+    header = list(CSV_COLUMNS[:20]) + ([extra] if extra else [])
+    rows = [[f"{0.1 * k:.1f}"] + [str(0.001 * k + j) for j in range(1, len(header))] for k in range(5)]
+    return "\n".join(sep.join(r) for r in [header] + rows) + "\n"
+
+
+def test_logs_with_a_twice_named_column_or_another_separator_are_refused(tmp_path):
+    from jaxauv.io import ConfigError, read_trajectory_csv
+
+    path = tmp_path / "log.csv"
+    path.write_text(_log_text(extra="y_m"))  # a second y_m: it replaced the first without a word
+    with pytest.raises(ConfigError, match=r"log.csv: y_m: column appears twice in the header"):
+        read_trajectory_csv(path)
+    path.write_text(_log_text(sep=";"))  # a spreadsheet's export: the whole row was one column
+    with pytest.raises(ConfigError, match=r"log.csv: row 1: columns separated by ';'"):
+        read_trajectory_csv(path)
+    path.write_text(_log_text())
+    log = read_trajectory_csv(path)
+    assert log["y_m"][2] == pytest.approx(2.002) and log["t_s"][-1] == pytest.approx(0.4)
