@@ -104,8 +104,9 @@ def _number(path, where, value, *, positive=False, nonnegative=False):
 
 
 def _plausible(path, section, key, value):
-    """``value`` (a number or a list) checked against :data:`PLAUSIBLE`; returns it."""
-    lo, hi = PLAUSIBLE[(section, key)]
+    """``value`` (a number or a list) checked against :data:`PLAUSIBLE`; returns it.  A tuning file's
+    ``cases[i]`` takes the bounds of the scenario section its key belongs to."""
+    lo, hi = PLAUSIBLE[(section if not section.startswith("cases[") else "environment", key)]
     for x in (value if isinstance(value, list) else [value]):
         if not lo <= x <= hi:
             raise ConfigError(f"{path}: [{section}] {key}: {x:g} is implausible (expected {lo:g} to {hi:g}; "
@@ -778,8 +779,8 @@ def load_tuning(path) -> TuningSpec:
         vals = [_number(path, f"[{where}] {k}", c.get(k, sp_doc[k])) for k in _SETPOINT_KEYS]
         setpoint = vals[:3] + [math.radians(v) for v in vals[3:]]
         _pitch_ok(path, f"[{where}]", setpoint[3])
-        current = (np.asarray(scenario.current) if "current_mps" not in c
-                   else _vector(path, f"[{where}] current_mps", c["current_mps"], 3))
+        current = (np.asarray(scenario.current) if "current_mps" not in c else  # the [environment] bounds too
+                   _plausible(path, where, "current_mps", _vector(path, f"[{where}] current_mps", c["current_mps"], 3)))
         table, clr = merge_targets(default_targets,
                                    *(_targets_table(path, f"{where}.targets", c["targets"], clearance)
                                      if "targets" in c else ({}, clearance)))

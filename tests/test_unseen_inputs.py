@@ -210,3 +210,11 @@ def test_logs_with_a_twice_named_column_or_another_separator_are_refused(tmp_pat
     path.write_text(_log_text())
     log = read_trajectory_csv(path)
     assert log["y_m"][2] == pytest.approx(2.002) and log["t_s"][-1] == pytest.approx(0.4)
+
+
+def test_a_tuning_cases_current_has_the_scenarios_bounds(tmp_path, capsys):
+    path = tmp_path / "t.toml"
+    path.write_text("[tuning]\ntune = [\"yaw\"]\n[targets.yaw]\novershoot_pct = 5.0\n"
+                    "[[cases]]\nname = \"flood\"\nyaw_deg = 5.0\ncurrent_mps = [9.0, 0.0, 0.0]\n")
+    code, err = _error(capsys, ["tune", "--scenario", str(path), "--out", str(tmp_path / "g.json")])
+    assert code == 2 and f"{path}: [cases[0]] current_mps: 9 is implausible (expected -2 to 2" in err
