@@ -218,3 +218,17 @@ def test_a_tuning_cases_current_has_the_scenarios_bounds(tmp_path, capsys):
                     "[[cases]]\nname = \"flood\"\nyaw_deg = 5.0\ncurrent_mps = [9.0, 0.0, 0.0]\n")
     code, err = _error(capsys, ["tune", "--scenario", str(path), "--out", str(tmp_path / "g.json")])
     assert code == 2 and f"{path}: [cases[0]] current_mps: 9 is implausible (expected -2 to 2" in err
+
+
+def test_the_hardware_path_refuses_the_measured_rate_derivative_by_its_key(tmp_path, capsys):
+    """The firmware and the host loop pass the controller no rates: export-c failed with the internal
+    'controller_step: derivative_from_rate is set but no rate was passed'."""
+    path = tmp_path / "s.toml"
+    path.write_text("[controller]\nderivative_from_rate = [\"pitch\"]\n[simulation]\nduration_s = 2.0\n")
+    code, err = _error(capsys, ["virtual-due", "--scenario", str(path)])
+    assert code == 2 and f"{path}: [controller] derivative_from_rate: the hardware path" in err, err
+    from jaxauv.hil.export_c import check_supported  # export-c and pil (export-c runs in a child process)
+    from jaxauv.io import load_scenario
+
+    with pytest.raises(ValueError, match=r"^\[controller\] derivative_from_rate: the firmware"):
+        check_supported(load_scenario(path)[1])

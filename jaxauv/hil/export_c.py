@@ -85,6 +85,9 @@ def check_supported(scenario):
         if not np.all(np.isfinite(taus) & (taus >= 0) & (taus <= MAX_COMMAND_TAU_S)):
             raise ValueError(f"[controller] command_filter_s: the firmware takes finite time constants in "
                              f"[0, {MAX_COMMAND_TAU_S:g}] s, got {taus}")
+    if any(scenario.derivative_from_rate):
+        raise ValueError("[controller] derivative_from_rate: the firmware differences the estimate (it takes no "
+                         "measured rate); leave it false")
     s = scenario.sensors
     if s is None:
         raise ValueError("[sensors] enabled: the firmware estimates from raw readings; a scenario with perfect "

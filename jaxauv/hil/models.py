@@ -69,6 +69,9 @@ class World:
         if scenario.sensors is None:
             raise ConfigError(f"{where}: [sensors] enabled: the hardware path needs the sensor chain "
                               "(the Due sends readings, not the true state); set enabled = true")
+        if any(scenario.derivative_from_rate):  # the host loop and the Due pass the controller no rates
+            raise ConfigError(f"{where}: [controller] derivative_from_rate: the hardware path differences "
+                              f"the estimate (no measured rate reaches the controller); leave it false")
         self.vehicle, self.gains, self.scenario, self.seed = vehicle, gains, scenario, seed
         self.sensors = scenario.sensors
         self.dtype = vehicle.mass.dtype
