@@ -349,6 +349,38 @@ def cmd_identify(args):
 
 _EXTRA_HANDLERS = {}  # subcommands registered by their own modules
 
+#: Per command, the options that name outputs: (option, "dir" | "file").  Checked before any work, so a
+#: file in the way of --out is a one-line error, not a traceback after a long tune.
+OUTPUTS = {"simulate": (("out", "dir"),), "robustness": (("out", "dir"),), "export-c": (("out", "dir"),),
+           "pil": (("out", "dir"),), "hil": (("out", "dir"),),
+           "tune": (("out", "file"), ("plots", "dir"), ("checkpoint", "file")), "identify": (("out", "file"),)}
+
+
+def check_outputs(args) -> None:
+    """ConfigError naming the option for an output path that cannot be written: an existing path of the
+    wrong kind, a file where a folder must be, or (for a file) a folder that does not exist."""
+    from .io import ConfigError
+
+    for option, kind in OUTPUTS.get(args.command, ()):
+        value = getattr(args, option, None)
+        if not value:
+            continue
+        path = pathlib.Path(value)
+        flag = f"--{option} {value}"
+        if kind == "dir" and path.exists() and not path.is_dir():
+            raise ConfigError(f"{flag}: exists and is not a directory")
+        if kind == "file" and path.is_dir():
+            raise ConfigError(f"{flag}: is a directory; give a file name")
+        parent = path if kind == "dir" else path.parent
+        while not parent.exists():  # folders are created; a file on the way is not one
+            if kind == "file":
+                raise ConfigError(f"{flag}: the directory {parent} does not exist")
+            parent = parent.parent
+        if not parent.is_dir():
+            raise ConfigError(f"{flag}: {parent} is a file, not a directory")
+        if not os.access(parent, os.W_OK):
+            raise ConfigError(f"{flag}: {parent} is not writable")
+
 
 def build_parser():
     from .identify import JITTER_FRACTION
@@ -422,6 +454,7 @@ def main(argv=None):
     from .hil.cli import handlers as hardware_handlers
     handlers.update(hardware_handlers())
     try:
+        check_outputs(args)
         handlers.get(args.command, getattr(args, "handler", None))(args)
     except _Fail as exc:
         print(f"jaxauv: error: {exc}", file=sys.stderr)
@@ -433,6 +466,9 @@ def main(argv=None):
         where = getattr(args, "scenario", None) or "built-in scenario"
         print(f"jaxauv: error: {where}: {str(exc).splitlines()[0]}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except OSError as exc:  # writing an output failed after the checks (disk full, removed folder)
+        print(f"jaxauv: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -232,3 +232,31 @@ def test_the_hardware_path_refuses_the_measured_rate_derivative_by_its_key(tmp_p
 
     with pytest.raises(ValueError, match=r"^\[controller\] derivative_from_rate: the firmware"):
         check_supported(load_scenario(path)[1])
+
+
+# ------------------------------------------------------------ outputs that cannot be written
+
+def test_outputs_in_the_way_are_refused_before_any_work(tmp_path, capsys):
+    """A file where --out's folder goes was a FileExistsError / NotADirectoryError traceback (exit 1),
+    for tune and identify only after the whole fit."""
+    blocker = tmp_path / "taken"
+    blocker.write_text("not a folder\n")
+    scenario = tmp_path / "s.toml"
+    scenario.write_text("[setpoint]\nyaw_deg = 5.0\n[simulation]\nduration_s = 0.2\n")
+    tuning = tmp_path / "t.toml"
+    tuning.write_text("[tuning]\ntune = [\"yaw\"]\n[targets.yaw]\novershoot_pct = 5.0\n")
+    log = tmp_path / "log.csv"
+    log.write_text(_log_text())
+    cases = [(["simulate", "--scenario", str(scenario), "--out", str(blocker)], "exists and is not a directory"),
+             (["simulate", "--scenario", str(scenario), "--out", str(blocker / "sub")],
+              f"{blocker} is a file, not a directory"),
+             (["tune", "--scenario", str(tuning), "--out", str(tmp_path / "nowhere" / "g.json")],
+              f"the directory {tmp_path / 'nowhere'} does not exist"),
+             (["tune", "--scenario", str(tuning), "--out", str(tmp_path)], "is a directory; give a file name"),
+             (["identify", "--log", str(log), "--out", str(blocker / "c.json")], "is a file, not a directory"),
+             (["robustness", "--scenario", str(scenario), "--spread", str(scenario), "--samples", "2",
+               "--out", str(blocker)], "exists and is not a directory")]
+    for argv, fragment in cases:
+        code, err = _error(capsys, argv)
+        assert code == 2 and "--" in err and fragment in err, (argv, err)
+    assert blocker.read_text() == "not a folder\n"
