@@ -59,7 +59,8 @@ PLAUSIBLE = {("vehicle", "mass_kg"): (0.1, 1000.0), ("vehicle", "length_m"): (0.
              ("vehicle", "rho_kgpm3"): (900.0, 1100.0), ("vehicle", "buoyancy_ratio"): (0.5, 2.0),
              ("vehicle", "bg_m"): (0.0, 1.0), ("vehicle", "pump_max_flow_lps"): (1e-4, 10.0),
              ("vehicle", "pump_time_constant_s"): (1e-3, 60.0),
-             ("environment", "current_mps"): (-2.0, 2.0), ("simulation", "duration_s"): (0.0, 86400.0),
+             ("environment", "current_mps"): (-2.0, 2.0), ("setpoint", "surge_mps"): (-2.0, 2.0),
+             ("simulation", "duration_s"): (0.0, 86400.0),
              ("simulation", "dt_s"): (1e-5, 1.0), ("simulation", "control_period_s"): (1e-4, 10.0)}
 PIPE_LENGTHS = 4.0
 #: RK4 is stable on a first-order lag for dt up to 2.785 time constants (its real-axis limit); a pump lag
@@ -106,7 +107,8 @@ def _number(path, where, value, *, positive=False, nonnegative=False):
 def _plausible(path, section, key, value):
     """``value`` (a number or a list) checked against :data:`PLAUSIBLE`; returns it.  A tuning file's
     ``cases[i]`` takes the bounds of the scenario section its key belongs to."""
-    lo, hi = PLAUSIBLE[(section if not section.startswith("cases[") else "environment", key)]
+    lo, hi = PLAUSIBLE[(section if not section.startswith("cases[") else
+                        "setpoint" if key == "surge_mps" else "environment", key)]
     for x in (value if isinstance(value, list) else [value]):
         if not lo <= x <= hi:
             raise ConfigError(f"{path}: [{section}] {key}: {x:g} is implausible (expected {lo:g} to {hi:g}; "
@@ -327,7 +329,7 @@ def _scenario_and_seed(path, doc: dict):
     ini, sp, c = s["initial"], s["setpoint"], s["controller"]
     eta0 = [_number(path, f"[initial] {k}", ini[k]) for k in ("x_m", "y_m", "z_m")]
     eta0 += [math.radians(_number(path, f"[initial] {k}", ini[k])) for k in ("roll_deg", "pitch_deg", "yaw_deg")]
-    setpoint = [_number(path, "[setpoint] surge_mps", sp["surge_mps"]),
+    setpoint = [_plausible(path, "setpoint", "surge_mps", _number(path, "[setpoint] surge_mps", sp["surge_mps"])),
                 _number(path, "[setpoint] sway_m", sp["sway_m"]),
                 _number(path, "[setpoint] heave_m", sp["heave_m"]),
                 math.radians(_number(path, "[setpoint] pitch_deg", sp["pitch_deg"])),
@@ -777,6 +779,7 @@ def load_tuning(path) -> TuningSpec:
             if k not in _SETPOINT_KEYS + ("name", "current_mps", "targets"):
                 raise _unknown(path, where, k, _SETPOINT_KEYS + ("name", "current_mps", "targets"))
         vals = [_number(path, f"[{where}] {k}", c.get(k, sp_doc[k])) for k in _SETPOINT_KEYS]
+        _plausible(path, where, "surge_mps", vals[0])
         setpoint = vals[:3] + [math.radians(v) for v in vals[3:]]
         _pitch_ok(path, f"[{where}]", setpoint[3])
         current = (np.asarray(scenario.current) if "current_mps" not in c else  # the [environment] bounds too

@@ -146,6 +146,8 @@ def test_yaw_metrics_follow_the_short_turn_the_controller_makes(tmp_path):
     # pitch beyond the Euler singularity ran silently (200 deg 'settled' nowhere)
     ("[setpoint]\npitch_deg = 200.0\n", "[setpoint] pitch_deg: 200 deg is at or beyond +-90 deg"),
     ("[initial]\npitch_deg = -90.0\n", "[initial] pitch_deg: -90 deg is at or beyond +-90 deg"),
+    # 250 times the full surge speed (a cm/s slip) ran 60 s toward a speed the pumps cannot give
+    ("[setpoint]\nsurge_mps = 50.0\n", "[setpoint] surge_mps: 50 is implausible (expected -2 to 2"),
 ])
 def test_scenario_values_the_run_cannot_take_name_their_key(tmp_path, capsys, text, fragment):
     path = tmp_path / "s.toml"
@@ -218,6 +220,9 @@ def test_a_tuning_cases_current_has_the_scenarios_bounds(tmp_path, capsys):
                     "[[cases]]\nname = \"flood\"\nyaw_deg = 5.0\ncurrent_mps = [9.0, 0.0, 0.0]\n")
     code, err = _error(capsys, ["tune", "--scenario", str(path), "--out", str(tmp_path / "g.json")])
     assert code == 2 and f"{path}: [cases[0]] current_mps: 9 is implausible (expected -2 to 2" in err
+    path.write_text(path.read_text().replace("current_mps = [9.0, 0.0, 0.0]", "surge_mps = -5.0"))
+    code, err = _error(capsys, ["tune", "--scenario", str(path), "--out", str(tmp_path / "g.json")])
+    assert code == 2 and f"{path}: [cases[0]] surge_mps: -5 is implausible (expected -2 to 2" in err
 
 
 def test_the_hardware_path_refuses_the_measured_rate_derivative_by_its_key(tmp_path, capsys):
