@@ -265,3 +265,17 @@ def test_outputs_in_the_way_are_refused_before_any_work(tmp_path, capsys):
         code, err = _error(capsys, argv)
         assert code == 2 and "--" in err and fragment in err, (argv, err)
     assert blocker.read_text() == "not a folder\n"
+
+
+def test_a_percent_of_a_zero_scenario_value_says_so(tmp_path):
+    from jaxauv.io import ConfigError
+    from jaxauv.robustness.spread import load_spread
+
+    spread = tmp_path / "u.toml"
+    spread.write_text("[initial.y_m]\ndistribution = 'uniform'\npercent = 10\n")  # the default start y = 0
+    with pytest.raises(ConfigError, match=r"\[initial.y_m\] percent: the scenario's value is 0.0, a percentage of 0 "
+                                          r"is no spread; give high and low"):
+        load_spread(spread, {})
+    spread.write_text("[initial.y_m]\ndistribution = 'uniform'\npercent = 10\n")
+    q = load_spread(spread, {"initial": {"y_m": 0.05}}).quantities[0]
+    assert q.params["low"][0] == pytest.approx(0.045) and q.params["high"][0] == pytest.approx(0.055)

@@ -243,6 +243,9 @@ def _quantity(path, name, body, nominal) -> Quantity:
             raise ConfigError(f"{path}: {where} percent: must be > 0, got {pct}")
         v = np.broadcast_to(np.asarray(nominal, np.float64), shape).reshape(-1) if shape else np.atleast_1d(
             np.asarray(nominal, np.float64))
+        if np.any(v == 0):  # an empty range, reported below as 'high must be > low'
+            raise ConfigError(f"{path}: {where} percent: the scenario's value is {v.tolist() if shape else 0.0}, "
+                              f"a percentage of 0 is no spread; give {' and '.join(sorted(full))}")
         half = np.abs(v) * pct / 100.0
         params = {"low": v - half, "high": v + half} if dist == "uniform" else {"mean": v.copy(), "std": half}
     elif keys == full:
