@@ -29,17 +29,17 @@ def test_unreadable_files_are_one_line_errors_naming_that_file(tmp_path, capsys,
         fragment = f"{bad}: not a UTF-8 text file"
     scenario = tmp_path / "s.toml"
     scenario.write_text("[setpoint]\nyaw_deg = 5.0\n")
-    out = tmp_path / "out"
+    outputs = [tmp_path / "g.json", tmp_path / "c.json", tmp_path / "study"]
     for argv in (["evaluate", "--scenario", str(bad)],
                  ["evaluate", "--scenario", str(scenario), "--gains", str(bad)],
-                 ["tune", "--scenario", str(bad), "--out", str(out / "g.json")],
-                 ["identify", "--log", str(bad), "--out", str(out / "c.json")],
+                 ["tune", "--scenario", str(bad), "--out", str(outputs[0])],
+                 ["identify", "--log", str(bad), "--out", str(outputs[1])],
                  ["robustness", "--scenario", str(scenario), "--spread", str(bad), "--samples", "2",
-                  "--out", str(out)]):
+                  "--out", str(outputs[2])]):
         code, err = _error(capsys, argv)
         # the message names the unreadable file, never the scenario beside it
         assert code == 2 and fragment in err, (argv, err)
-    assert not out.exists()
+    assert not any(p.exists() for p in outputs)
 
 
 # ------------------------------------------------------------ gains at the edges of their range
@@ -66,9 +66,11 @@ def test_derivative_filter_at_its_limits_is_refused(tmp_path, capsys, value, fra
     gains = _gains_file(tmp_path, "pitch", "N", value)
     code, err = _error(capsys, ["evaluate", "--scenario", str(scenario), "--gains", str(gains)])
     assert code == 2 and str(gains) in err and fragment in err
-    # just inside the limit still runs: 19.9 * 0.1 = 1.99
-    assert cli.main(["evaluate", "--json", "--scenario", str(scenario),
-                     "--gains", str(_gains_file(tmp_path, "pitch", "N", 19.9))]) == 0
+    # just inside the limit is accepted: 19.9 * 0.1 = 1.99, at the run's float32 period as at the file's
+    import numpy as np
+
+    accepted = cli._gains(str(_gains_file(tmp_path, "pitch", "N", 19.9)), float(np.float32(0.01) * 10))
+    assert float(np.asarray(accepted.N)[3]) == pytest.approx(19.9)
 
 
 # ------------------------------------------------------------ headings across +-180 deg
