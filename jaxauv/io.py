@@ -243,10 +243,11 @@ def sensors_from_table(path, t: dict, period: float, pipe_diameter: float, hull_
     seed = _count(path, "[sensors] seed", t["seed"], minimum=0)
     if seed >= 2**32:
         raise ConfigError(f"{path}: [sensors] seed: expected an integer below 2**32, got {seed}")
-    if not enabled:
-        return None, seed
+    # checked with the chain off too: a typo must not wait until the user turns the chain back on
     if t["estimator"] not in ESTIMATORS:
         raise ConfigError(f"{path}: [sensors] estimator: {t['estimator']!r} is not one of {', '.join(ESTIMATORS)}")
+    if not enabled:
+        return None, seed
     num = lambda k, **kw: _number(path, f"[sensors] {k}", t[k], **kw)  # noqa: E731
     sonar_period = period if t["sonar_period_s"] is None else num("sonar_period_s", positive=True)
     every = sonar_period / period

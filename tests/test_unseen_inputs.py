@@ -150,6 +150,8 @@ def test_yaw_metrics_follow_the_short_turn_the_controller_makes(tmp_path):
     ("[initial]\npitch_deg = -90.0\n", "[initial] pitch_deg: -90 deg is at or beyond +-90 deg"),
     # 250 times the full surge speed (a cm/s slip) ran 60 s toward a speed the pumps cannot give
     ("[setpoint]\nsurge_mps = 50.0\n", "[setpoint] surge_mps: 50 is implausible (expected -2 to 2"),
+    # a typo'd estimator passed while the chain was off, to fail only once it was turned back on
+    ("[sensors]\nenabled = false\nestimator = \"ekf\"\n", "[sensors] estimator: 'ekf' is not one of"),
 ])
 def test_scenario_values_the_run_cannot_take_name_their_key(tmp_path, capsys, text, fragment):
     path = tmp_path / "s.toml"
