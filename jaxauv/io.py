@@ -59,9 +59,13 @@ PLAUSIBLE = {("vehicle", "mass_kg"): (0.1, 1000.0), ("vehicle", "length_m"): (0.
              ("vehicle", "rho_kgpm3"): (900.0, 1100.0), ("vehicle", "buoyancy_ratio"): (0.5, 2.0),
              ("vehicle", "bg_m"): (0.0, 1.0), ("vehicle", "pump_max_flow_lps"): (1e-4, 10.0),
              ("vehicle", "pump_time_constant_s"): (1e-3, 60.0),
-             ("environment", "current_mps"): (-2.0, 2.0), ("simulation", "duration_s"): (0.0, 86400.0),
+             ("environment", "current_mps"): (-2.0, 2.0), ("setpoint", "surge_mps"): (-2.0, 2.0),
+             ("simulation", "duration_s"): (0.0, 86400.0),
              ("simulation", "dt_s"): (1e-5, 1.0), ("simulation", "control_period_s"): (1e-4, 10.0)}
 PIPE_LENGTHS = 4.0
+#: RK4 is stable on a first-order lag for dt up to 2.785 time constants (its real-axis limit); a pump lag
+#: shorter than dt_s / RK4_STABLE makes the run non-finite (measured: 0.004 s runs at dt 0.01 s, 0.0035 s does not).
+RK4_STABLE = 2.78
 _UNIT_SUFFIXES = ("_mps2", "_kg", "_m", "_m2", "_m3", "_mps", "_dps", "_deg", "_rad", "_s", "_ms", "_min", "_lps",
                   "_kgpm3", "_kgm2", "_mm", "_cm", "_ft", "_kn", "_h", "_lpm", "_m3ps")
 _CHOICES = {"logic": ("hard", "smooth"), "mixer": ("clip", "desaturate"), "actuation": ("thrust", "flow"),
@@ -101,8 +105,10 @@ def _number(path, where, value, *, positive=False, nonnegative=False):
 
 
 def _plausible(path, section, key, value):
-    """``value`` (a number or a list) checked against :data:`PLAUSIBLE`; returns it."""
-    lo, hi = PLAUSIBLE[(section, key)]
+    """``value`` (a number or a list) checked against :data:`PLAUSIBLE`; returns it.  A tuning file's
+    ``cases[i]`` takes the bounds of the scenario section its key belongs to."""
+    lo, hi = PLAUSIBLE[(section if not section.startswith("cases[") else
+                        "setpoint" if key == "surge_mps" else "environment", key)]
     for x in (value if isinstance(value, list) else [value]):
         if not lo <= x <= hi:
             raise ConfigError(f"{path}: [{section}] {key}: {x:g} is implausible (expected {lo:g} to {hi:g}; "
@@ -116,12 +122,28 @@ def _vector(path, where, value, n):
     return [_number(path, f"{where}[{i}]", x) for i, x in enumerate(value)]
 
 
-def read_toml(path) -> dict:
+def read_text(path) -> str:
+    """A UTF-8 text file's contents; every way it cannot be read is a one-line :class:`ConfigError`
+    (a directory, no permission or a binary file would otherwise surface as a traceback)."""
     try:
         with open(path, "rb") as fh:
-            return tomllib.load(fh)
+            data = fh.read()
     except FileNotFoundError:
         raise ConfigError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a file") from None
+    except OSError as exc:  # permissions, a broken link, ...
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a UTF-8 text file (byte {exc.start}: {data[exc.start:exc.start + 1]!r}); "
+                          f"is it the right file?") from None
+
+
+def read_toml(path) -> dict:
+    try:
+        return tomllib.loads(read_text(path))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: malformed TOML: {exc}") from None
 
@@ -197,6 +219,15 @@ def _count(path, where, value, minimum=1):
     return value
 
 
+def _drift(path, value):
+    """``[sensors] imu_drift_deg_per_sqrt_s``: three random-walk intensities, each >= 0."""
+    where = "[sensors] imu_drift_deg_per_sqrt_s"
+    drift = _vector(path, where, value, 3)
+    if min(drift) < 0:
+        raise ConfigError(f"{path}: {where}: a random-walk intensity must be >= 0, got {drift}")
+    return drift
+
+
 def sensors_from_table(path, t: dict, period: float, pipe_diameter: float, hull_radius: float | None,
                        given=frozenset()):
     """A :class:`~jaxauv.sensors.Sensors` from a [sensors] table, or None when disabled; and the seed.
@@ -212,10 +243,11 @@ def sensors_from_table(path, t: dict, period: float, pipe_diameter: float, hull_
     seed = _count(path, "[sensors] seed", t["seed"], minimum=0)
     if seed >= 2**32:
         raise ConfigError(f"{path}: [sensors] seed: expected an integer below 2**32, got {seed}")
-    if not enabled:
-        return None, seed
+    # checked with the chain off too: a typo must not wait until the user turns the chain back on
     if t["estimator"] not in ESTIMATORS:
         raise ConfigError(f"{path}: [sensors] estimator: {t['estimator']!r} is not one of {', '.join(ESTIMATORS)}")
+    if not enabled:
+        return None, seed
     num = lambda k, **kw: _number(path, f"[sensors] {k}", t[k], **kw)  # noqa: E731
     sonar_period = period if t["sonar_period_s"] is None else num("sonar_period_s", positive=True)
     every = sonar_period / period
@@ -238,8 +270,7 @@ def sensors_from_table(path, t: dict, period: float, pipe_diameter: float, hull_
               attitude_bias=[math.radians(x) for x in
                              _vector(path, "[sensors] imu_attitude_bias_deg", t["imu_attitude_bias_deg"], 3)],
               attitude_drift=(base.attitude_drift if t["imu_drift_deg_per_sqrt_s"] is None else
-                              [math.radians(x) for x in _vector(path, "[sensors] imu_drift_deg_per_sqrt_s",
-                                                                t["imu_drift_deg_per_sqrt_s"], 3)]),
+                              [math.radians(x) for x in _drift(path, t["imu_drift_deg_per_sqrt_s"])]),
               period=period, quantise=base.quantise,
               reset_samples=_count(path, "[sensors] imu_reset_samples", t["imu_reset_samples"]))
     if num("sonar_max_range_m", positive=True) <= pipe_diameter:
@@ -290,14 +321,22 @@ def _scenario_and_seed(path, doc: dict):
                           f"dt_s = {dt} s")
     if duration < period:
         raise ConfigError(f"{path}: [simulation] duration_s: {duration} s is shorter than one control period")
+    tau = float(np.asarray(vehicle.pumps.time_constant))
+    if dt > RK4_STABLE * tau:
+        key = "pump_time_constant_s" if "pump_time_constant_s" in doc.get("vehicle", {}) else None
+        raise ConfigError(f"{path}: {'[vehicle] pump_time_constant_s' if key else '[simulation] dt_s'}: the "
+                          f"{tau:g} s pump lag needs dt_s <= {RK4_STABLE * tau:.3g} s (RK4 is unstable beyond "
+                          f"dt = {RK4_STABLE:g} time constants; dt_s is {dt:g} s)")
     ini, sp, c = s["initial"], s["setpoint"], s["controller"]
     eta0 = [_number(path, f"[initial] {k}", ini[k]) for k in ("x_m", "y_m", "z_m")]
     eta0 += [math.radians(_number(path, f"[initial] {k}", ini[k])) for k in ("roll_deg", "pitch_deg", "yaw_deg")]
-    setpoint = [_number(path, "[setpoint] surge_mps", sp["surge_mps"]),
+    setpoint = [_plausible(path, "setpoint", "surge_mps", _number(path, "[setpoint] surge_mps", sp["surge_mps"])),
                 _number(path, "[setpoint] sway_m", sp["sway_m"]),
                 _number(path, "[setpoint] heave_m", sp["heave_m"]),
                 math.radians(_number(path, "[setpoint] pitch_deg", sp["pitch_deg"])),
                 math.radians(_number(path, "[setpoint] yaw_deg", sp["yaw_deg"]))]
+    _pitch_ok(path, "[setpoint]", setpoint[3])
+    _pitch_ok(path, "[initial]", eta0[4])
     for key, choices in _CHOICES.items():
         if c[key] not in choices:
             raise ConfigError(f"{path}: [controller] {key}: {c[key]!r} is not one of {', '.join(choices)}")
@@ -337,6 +376,14 @@ def _scenario_and_seed(path, doc: dict):
         derivative_from_rate=_derivative_from_rate(path, c, sensors),
     )
     return vehicle, scenario, seed
+
+
+def _pitch_ok(path, where, pitch):
+    """Pitch [rad] inside +-90 deg: the Euler-angle kinematics are singular there, and a pitch beyond it
+    is the same attitude as one inside with roll and yaw turned half a turn (no setpoint of this model)."""
+    if not abs(pitch) < math.pi / 2:
+        raise ConfigError(f"{path}: {where} pitch_deg: {math.degrees(pitch):g} deg is at or beyond +-90 deg, where "
+                          f"the Euler angles are singular (give a pitch between -90 and 90 deg)")
 
 
 def _derivative_from_rate(path, c, sensors):
@@ -429,16 +476,15 @@ def gains_from_dict(path, doc) -> Gains:
             if key not in body:
                 raise ConfigError(f"{path}: {axis}.{key}: missing gain")
             table[axis][key] = _number(path, f"{axis}.{key}", body[key], positive=(key == "N"))
+            if key == "N" and np.float32(table[axis][key]) == 0:  # the run would see N = 0
+                raise ConfigError(f"{path}: {axis}.N: {table[axis][key]:g} underflows float32, the run's float "
+                                  f"type, to 0 (N must be > 0)")
     return Gains.from_dict(table)
 
 
 def load_gains(path) -> Gains:
     """Gains from a JSON file ``{"surge": {"P":..,"I":..,"D":..,"N":..}, ...}``."""
-    try:
-        with open(path) as fh:
-            text = fh.read()
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: file not found") from None
+    text = read_text(path)
     if not text.strip():
         raise ConfigError(f"{path}: empty file; to use the recommended gains, leave out --gains")
     try:
@@ -573,11 +619,7 @@ def read_trajectory_csv(path) -> dict[str, np.ndarray]:
     Errors name the file, the row (line number in the file) and the column.
     """
     meta, header, rows, first = {}, None, [], 0
-    try:
-        with open(path) as fh:
-            lines = fh.read().splitlines()
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: file not found") from None
+    lines = read_text(path).splitlines()
     for number, line in enumerate(lines, start=1):
         if header is None and line.startswith("#"):
             key, _, value = line[1:].partition("=")
@@ -588,6 +630,16 @@ def read_trajectory_csv(path) -> dict[str, np.ndarray]:
             rows.append((number, line.split(",")))
     if header is None:
         raise ConfigError(f"{path}: no header row")
+    if len(header) == 1:
+        sep = next((c for c in (";", "\t", " ") if c in header[0].strip()), None)
+        if sep is not None:
+            raise ConfigError(f"{path}: row {first - 1}: columns separated by {sep!r}; a trajectory.csv separates "
+                              f"them by ','")
+    seen = set()
+    for name in header:
+        if name in seen:  # the later column would silently replace the earlier one
+            raise ConfigError(f"{path}: {name}: column appears twice in the header")
+        seen.add(name)
     data = np.empty((len(rows), len(header)))
     for i, (number, fields) in enumerate(rows):
         if len(fields) != len(header):
@@ -728,9 +780,11 @@ def load_tuning(path) -> TuningSpec:
             if k not in _SETPOINT_KEYS + ("name", "current_mps", "targets"):
                 raise _unknown(path, where, k, _SETPOINT_KEYS + ("name", "current_mps", "targets"))
         vals = [_number(path, f"[{where}] {k}", c.get(k, sp_doc[k])) for k in _SETPOINT_KEYS]
+        _plausible(path, where, "surge_mps", vals[0])
         setpoint = vals[:3] + [math.radians(v) for v in vals[3:]]
-        current = (np.asarray(scenario.current) if "current_mps" not in c
-                   else _vector(path, f"[{where}] current_mps", c["current_mps"], 3))
+        _pitch_ok(path, f"[{where}]", setpoint[3])
+        current = (np.asarray(scenario.current) if "current_mps" not in c else  # the [environment] bounds too
+                   _plausible(path, where, "current_mps", _vector(path, f"[{where}] current_mps", c["current_mps"], 3)))
         table, clr = merge_targets(default_targets,
                                    *(_targets_table(path, f"{where}.targets", c["targets"], clearance)
                                      if "targets" in c else ({}, clearance)))

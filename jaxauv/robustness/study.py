@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._util import batch_compiler_options
-from ..evaluate import AXIS_UNITS
+from ..evaluate import AXIS_UNITS, step_final, step_tolerance
 from ..jets import AXES
 from ..metrics import step_info
 from ..simulate import rollout
@@ -77,15 +77,9 @@ class StudySpec:
 
 
 def spec_from_files(scenario_path, spread_path, gains, n_base, chunk, dtype="float32") -> StudySpec:
-    from ..io import ConfigError
+    from ..io import ConfigError, read_text
 
-    texts = []
-    for p in (scenario_path, spread_path):
-        try:
-            with open(p) as fh:
-                texts.append(fh.read())
-        except FileNotFoundError:
-            raise ConfigError(f"{p}: file not found") from None
+    texts = [read_text(p) for p in (scenario_path, spread_path)]
     if n_base < 1:
         raise ConfigError(f"--samples: expected an integer >= 1, got {n_base}")
     if chunk < 1:
@@ -103,7 +97,7 @@ class Study:
         from ..io import ConfigError, _scenario_and_seed
         from ..pid import Gains
         from .perturb import check_sensors_needed
-        from .spread import scenario_nominal, spread_from_doc
+        from .spread import check_for_scenario, scenario_nominal, spread_from_doc
 
         self.spec = spec
         dtype = jnp.dtype(spec.dtype)
@@ -121,6 +115,7 @@ class Study:
         self.nominal_doc = scenario_nominal(sdoc)
         self.spread = spread_from_doc(spec.spread_path, udoc, self.nominal_doc)
         check_sensors_needed(self.spread, scenario, spec.scenario_path)
+        check_for_scenario(self.spread, scenario, spec.scenario_path)
         gains = Gains.from_dict(spec.gains)
         self.base = Base(vehicle=vehicle, scenario=scenario, gains=gains,
                          inertia_from_mass=sdoc.get("vehicle", {}).get("inertia_kgm2") is None, seed=seed)
@@ -135,9 +130,12 @@ class Study:
         sc = scenario
         self.period = float(np.asarray(sc.control_period))
         self.ticks = sc.ticks
-        sp = np.broadcast_to(np.asarray(sc.setpoint, np.float64), (sc.ticks, 5))[-1]
+        sp = np.broadcast_to(np.asarray(sc.setpoint, np.float64), (sc.ticks, 5))[-1].copy()
         start = np.array([0.0, *np.asarray(sc.eta0, np.float64)[[1, 2, 4, 5]]])
-        self.stepped = tuple(a for k, a in enumerate(AXES) if abs(sp[k] - start[k]) > 1e-9)
+        sp[4] = step_final("yaw", start[4], sp[4])  # the heading the controller turns to, the short way
+        raw = np.broadcast_to(np.asarray(sc.setpoint, np.float64), (sc.ticks, 5))[-1]
+        self.stepped = tuple(a for k, a in enumerate(AXES)
+                             if abs(sp[k] - start[k]) > step_tolerance(np.asarray(sc.setpoint).dtype, raw[k], start[k]))
         self.stride = max(1, -(-sc.ticks // ENVELOPE_TIMES))
         self.times = np.arange(0, sc.ticks, self.stride) * self.period
         scale = np.array([AXIS_UNITS[a][1] for a in AXES])
@@ -178,7 +176,8 @@ class Study:
         scale = jnp.asarray([AXIS_UNITS[a][1] for a in AXES], dtype)
         signals = jnp.stack([traj.nu[:, 0], traj.eta[:, 1], traj.eta[:, 2], traj.eta[:, 4], traj.eta[:, 5]],
                             axis=1) * scale
-        sp = traj.setpoint[-1] * scale
+        sp = traj.setpoint[-1]
+        sp = sp.at[4].set(step_final("yaw", traj.eta[0, 5], sp[4])) * scale  # as jaxauv evaluate measures it
         out = []
         for a in self.stepped:
             k = AXES.index(a)
