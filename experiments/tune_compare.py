@@ -1,7 +1,7 @@
 """Levenberg-Marquardt, Adam and CMA-ES on the same batch, residual loss, rollout and hard check.
 
     python experiments/tune_compare.py [--json] [--budget-s 240] [--check-every 5]
-        [--methods lm,lm_check2,lm_exact,adam,cma]
+        [--methods lm,lm_check2,lm_exact,adam,cma] [--lm-options damping0=1.0,max_broyden=2]
         [--layout tree|vec|vec_opts] [--host-devices 1,2]
 
 One process, one scenario batch (experiments/scenarios/table10.toml on the
@@ -134,6 +134,26 @@ def _summary(r, forward_s, members):
             "improved_on_start": r.improved, "final": final_metrics(r.report)}
 
 
+LM_OPTIONS = None
+"""The LMOptions of the lm and lm_check2 entries (None: lm_tune's own); set by --lm-options."""
+
+
+def parse_lm_options(text: str):
+    """``"damping0=1.0,max_broyden=2"`` -> :func:`jaxauv.tune.lm_tune_options` with those fields replaced."""
+    from jaxauv.lm import LMOptions
+    from jaxauv.tune import lm_tune_options
+
+    fields = {f.name: f.type for f in dataclasses.fields(LMOptions)}
+    overrides = {}
+    for item in filter(None, (x.strip() for x in text.split(","))):
+        key, _, value = item.partition("=")
+        if key not in fields or not value:
+            raise ValueError(f"--lm-options: {item!r}: expected KEY=VALUE with KEY one of {', '.join(fields)}")
+        overrides[key] = value.lower() == "true" if value.lower() in ("true", "false") else (
+            int(value) if key == "max_broyden" else float(value))
+    return lm_tune_options(**overrides)
+
+
 def run(axes, spec, hand, budget, check_every, popsize, methods, devices=(1,)):
     gmap, train, verify_batch = problem_from_spec(spec._replace(axes=tuple(axes)), hand)
     theta0 = gmap.theta0()
@@ -179,10 +199,10 @@ def _race(gmap, train, verify_batch, theta0, cfg, budget, check_every, popsize, 
 
     if "lm" in methods:
         results["lm" + tag] = lm_tune(gmap, train, cfg, steps=1000, verify_batch=verify_batch, check_every=1,
-                                stop_at_target=True, max_seconds=budget)
+                                stop_at_target=True, max_seconds=budget, options=LM_OPTIONS)
     if "lm_check2" in methods:  # the same LM, its hard check after every second accepted step only
         results["lm_check2" + tag] = lm_tune(gmap, train, cfg, steps=1000, verify_batch=verify_batch, check_every=2,
-                                       stop_at_target=True, max_seconds=budget)
+                                       stop_at_target=True, max_seconds=budget, options=LM_OPTIONS)
     if "lm_exact" in methods:  # the solver before Broyden updates: a true Jacobian after every accepted step
         results["lm_exact" + tag] = lm_tune(gmap, train, cfg, steps=1000, verify_batch=verify_batch, check_every=1,
                                       stop_at_target=True, max_seconds=budget,
@@ -243,6 +263,8 @@ def main():
                          ".compiler_options; default: the tuning file's)")
     ap.add_argument("--methods", default="lm,adam,cma", help="comma-separated subset of lm, lm_check2 (LM, hard check every second step), "
                     "lm_exact (LM without Broyden updates), adam, cma")
+    ap.add_argument("--lm-options", default="", help="LMOptions fields for lm and lm_check2 over lm_tune's own, "
+                    "e.g. damping0=1.0,max_broyden=2,ratio_damping=false")
     ap.add_argument("--host-devices", default="1", help="comma list of device counts to run every method on "
                     "(e.g. 1,2: LM's Jacobian and CMA-ES's population split over 2 XLA CPU devices)")
     args = ap.parse_args()
@@ -250,6 +272,12 @@ def main():
     if any(d < 1 for d in devices) or max(devices) > len(jax.devices()):
         ap.error(f"--host-devices: counts from 1 to {len(jax.devices())}, got {args.host_devices}")
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if args.lm_options:
+        global LM_OPTIONS
+        try:
+            LM_OPTIONS = parse_lm_options(args.lm_options)
+        except ValueError as exc:
+            ap.error(str(exc))
     known = ("lm", "lm_check2", "lm_exact", "adam", "cma")
     bad = [m for m in methods if m not in known]
     if bad or not methods:

@@ -34,6 +34,7 @@ import numpy as np
 import optax
 
 from ._util import as_float, batch_options_key
+from .evaluate import step_final
 from .jets import AXES
 from .metrics import step_info
 from .pid import Gains
@@ -687,6 +688,9 @@ def _hard_members(gains, vehicles, scenarios, keys, bands, vectorised=False, ski
                        batch_axis=_MEMBERS if skip_far else None)
         y = axis_signals(traj)
         y0, yf = y[0], traj.setpoint[-1]
+        # yaw is measured against the heading the controller turns to (the short way, evaluate.step_final)
+        yaw = AXES.index("yaw")
+        yf = jnp.concatenate([yf[:yaw], step_final("yaw", y0[yaw:yaw + 1], yf[yaw:yaw + 1]), yf[yaw + 1:]])
         info = jax.vmap(lambda yk, a, b, bd: step_info(traj.t, yk, a, b, settling_threshold=bd),
                         in_axes=(1, 0, 0, 0))(y, y0, yf, band / 100.0)
         stepped = jnp.abs(yf - y0) > STEP_TOL
@@ -980,6 +984,14 @@ def load_checkpoint(path, theta_like, state_like):
 
 # ---------------------------------------------------------------- Levenberg-Marquardt
 
+def lm_tune_options(**overrides):
+    """:func:`lm_tune`'s Levenberg-Marquardt options (:class:`jaxauv.lm.LMOptions`), with ``overrides``:
+    damping 0.1 at the start and Nielsen's rule after an accepted step (docs/model.md §13), ftol 1e-3."""
+    from .lm import LMOptions
+
+    return dataclasses.replace(LMOptions(ftol=1e-3, damping0=0.1, ratio_damping=True), **overrides)
+
+
 def lm_tune(gmap: GainMap, train: Batch, cfg: LossConfig, *, steps: int, verify_batch: Batch | None = None,
             check_every: int = 1, stop_at_target: bool = False, theta0=None, max_seconds: float | None = None,
             options=None, progress=None) -> TuneResult:
@@ -1034,7 +1046,7 @@ def lm_tune(gmap: GainMap, train: Batch, cfg: LossConfig, *, steps: int, verify_
 
     # stop once an accepted step gains less than 0.1 %: past that LM only polishes the smooth surrogate;
     # damping 0.1 and Nielsen's ratio rule: the fewest Jacobians to target measured (docs/model.md, "LM, measured")
-    options = options or LMOptions(ftol=1e-3, damping0=0.1, ratio_damping=True)
+    options = options or lm_tune_options()
     out = levenberg_marquardt(rj, res, x0, max_iterations=steps, options=options,
                               callback=callback, max_seconds=max_seconds)
     for h in history:

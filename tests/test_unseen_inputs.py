@@ -4,6 +4,8 @@ code before its fix.  Most of them stop at input checking (no closed loop is com
 
 import pathlib
 
+import numpy as np
+
 import pytest
 
 from jaxauv import cli
@@ -283,3 +285,22 @@ def test_a_percent_of_a_zero_scenario_value_says_so(tmp_path):
     spread.write_text("[initial.y_m]\ndistribution = 'uniform'\npercent = 10\n")
     q = load_spread(spread, {"initial": {"y_m": 0.05}}).quantities[0]
     assert q.params["low"][0] == pytest.approx(0.045) and q.params["high"][0] == pytest.approx(0.055)
+
+
+def test_tuner_check_measures_a_yaw_step_across_180_the_short_way():
+    """verify (the tuners' hard check) measured a 170 -> -170 deg yaw case against the literal -340 deg
+    step and reported it never settling, while the controller turns 20 deg to 190 deg; now it reads the
+    step the controller makes, the same figures as step_info on the simulated heading towards 190 deg."""
+    import jaxauv
+    from jaxauv.tune import Targets, make_batch, verify
+
+    v = jaxauv.paper_vehicle()
+    sc = jaxauv.make_scenario((0, 0, 0, 0, np.radians(-170)), eta0=(0, 0, 0, 0, 0, np.radians(170)), duration=12.0,
+                              pipe_diameter=0.8)
+    t = Targets.from_dict({"yaw": {"overshoot_pct": 10.0, "settling_time_s": 11.0}})
+    report = verify(jaxauv.recommended_gains(), make_batch([("yaw", sc, t)], [("paper", v)], [0]))
+    tr = jaxauv.simulate(v, jaxauv.recommended_gains(), sc)
+    own = jaxauv.step_info(tr.t, tr.eta[:, 5], np.radians(170), np.radians(190))
+    assert bool(report.meets[0])
+    assert float(report.settling_time_s[0, 4]) == pytest.approx(float(own.settling_time), abs=1e-4)
+    assert float(report.overshoot_pct[0, 4]) == pytest.approx(float(own.overshoot), abs=1e-3)
