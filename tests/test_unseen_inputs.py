@@ -304,3 +304,23 @@ def test_tuner_check_measures_a_yaw_step_across_180_the_short_way():
     assert bool(report.meets[0])
     assert float(report.settling_time_s[0, 4]) == pytest.approx(float(own.settling_time), abs=1e-4)
     assert float(report.overshoot_pct[0, 4]) == pytest.approx(float(own.overshoot), abs=1e-3)
+
+
+def test_tuning_loss_reads_a_yaw_case_across_180_as_the_short_turn():
+    """The smooth loss tracked a 170 -> -170 deg case as a -340 deg step: its residuals measured a response
+    the controller never makes.  Now the case -170 deg and the same heading written 190 deg give the same
+    loss (the controller turns the same 20 deg for both)."""
+    import jax
+    import jaxauv
+    from jaxauv.tune import LossConfig, Targets, batch_losses, for_gradients, make_batch
+
+    v = jaxauv.paper_vehicle()
+    t = Targets.from_dict({"yaw": {"overshoot_pct": 10.0, "settling_time_s": 8.0}})
+    cases = [(name, for_gradients(jaxauv.make_scenario((0, 0, 0, 0, np.radians(sp)), eta0=(0, 0, 0, 0, 0, np.radians(170)),
+                                                      duration=10.0, pipe_diameter=0.8)), t)
+             for name, sp in (("across", -170.0), ("written 190", 190.0))]
+    losses, _ = jax.jit(lambda g, b: batch_losses(g, b, LossConfig()))(jaxauv.recommended_gains(),
+                                                                        make_batch(cases, [("paper", v)], [0]))
+    a, b = (float(x) for x in np.asarray(losses))
+    assert np.isfinite(a) and b > 0
+    assert a == pytest.approx(b, rel=1e-4)
