@@ -404,7 +404,7 @@ def attitude_filter_step(params: AttitudeFilter, state, inputs) -> tuple[jax.Arr
     (s_phi, s_th), (c_phi, c_th) = sincos(state[:2])
     p, q, r = rates[0], rates[1], rates[2]
     lateral = q * s_phi + r * c_phi
-    c_th = jnp.where(jnp.abs(c_th) < 1e-3, jnp.where(c_th < 0, -1e-3, 1e-3), c_th)  # never at +-90 deg here
+    c_th = guard_cos(c_th)
     ts = params.period.astype(state.dtype)
     k = params.gain.astype(state.dtype)
     # component by component and one stack at the end: no scatter (slow in large batches on XLA:CPU)
@@ -415,13 +415,22 @@ def attitude_filter_step(params: AttitudeFilter, state, inputs) -> tuple[jax.Arr
     return est, est
 
 
+def guard_cos(c_th):
+    """cos(theta) kept at least 1e-3 from zero: the Euler rates divide by it (never near +-90 deg here)."""
+    return jnp.where(jnp.abs(c_th) < 1e-3, jnp.where(c_th < 0, -1e-3, 1e-3), c_th)
+
+
+def pitch_yaw_rates(c_phi, s_phi, c_th, q, r):
+    """(pitch', yaw') [rad/s] from the body rates q, r at roll phi and pitch theta (their cos and sin): the
+    attitude filter's own prediction rates, theta' = q cos(phi) - r sin(phi),
+    psi' = (q sin(phi) + r cos(phi)) / cos(theta)."""
+    return q * c_phi - r * s_phi, (q * s_phi + r * c_phi) / guard_cos(c_th)
+
+
 def euler_angle_rates(attitude, rates):
-    """(pitch', yaw') [rad/s] from body rates (3,) at an attitude (roll, pitch, ...): the attitude filter's
-    own prediction rates, theta' = q cos(phi) - r sin(phi), psi' = (q sin(phi) + r cos(phi)) / cos(theta)."""
+    """:func:`pitch_yaw_rates` at an attitude (roll, pitch, ...) from body rates (3,)."""
     (s_phi, _), (c_phi, c_th) = sincos(jnp.stack([attitude[0], attitude[1]]))
-    q, r = rates[1], rates[2]
-    c_th = jnp.where(jnp.abs(c_th) < 1e-3, jnp.where(c_th < 0, -1e-3, 1e-3), c_th)
-    return q * c_phi - r * s_phi, (q * s_phi + r * c_phi) / c_th
+    return pitch_yaw_rates(c_phi, s_phi, c_th, rates[1], rates[2])
 
 
 def accel_to_pipe(attitude, accel_body):

@@ -40,7 +40,7 @@ from ._util import as_float, check_field, materialise, sincos, wrap_angle
 from .dynamics import PlantState, _body_to_earth, _euler_rates, _trig
 from .filters import (MAD_TO_SIGMA, AttitudeFilter, Hampel, HampelState, KalmanFusion, KalmanState, SlidingAverage,
                       SlidingState, accel_to_pipe, attitude_filter_init, attitude_filter_step, attitude_gain,
-                      euler_angle_rates,
+                      euler_angle_rates, guard_cos, pitch_yaw_rates,
                       hampel_init, hampel_step, kalman_init, kalman_step, median_network, sliding_init, sliding_step)
 from .imu import IMU, IMUReading, IMUState, IMUTruth, imu_init, imu_step_with_noise, paper_imu
 from .sonar import Pipe, SonarArray, beam_range, paper_sonars, triangulate, wall_distances
@@ -613,7 +613,7 @@ def _attitude_components(p, x, attitude, rates):
     s_th, c_th = sincos(x[1])
     rp, rq, rr = rates
     lateral = rq * s_phi + rr * c_phi
-    c_th = jnp.where(jnp.abs(c_th) < 1e-3, jnp.where(c_th < 0, -1e-3, 1e-3), c_th)
+    c_th = guard_cos(c_th)
     ts = p.period.astype(x[0].dtype)
     k = p.gain.astype(x[0].dtype)
     pred = (x[0] + ts * (rp + lateral * s_th / c_th), x[1] + ts * (rq * c_phi - rr * s_phi),
@@ -786,9 +786,7 @@ def sensors_step_components(params: Sensors, c: dict, inputs: tuple[PlantState, 
                attitude=att_state, fix=fix, estimate=estimate, nu_prev=nu, tick=c["tick"] + 1)
     if not rate:
         return new, (measurement.astype(dtype), valid)
-    # filters.euler_angle_rates from the attitude's stored trigonometry (the same sincos, the same clamp)
+    # filters.euler_angle_rates from the attitude's stored trigonometry (the same sincos)
     cf, sf, ct, _, _, _ = trig
-    q, r = imu_rates[1], imu_rates[2]
-    ct = jnp.where(jnp.abs(ct) < 1e-3, jnp.where(ct < 0, -1e-3, 1e-3), ct)
-    rates = jnp.stack([nan, *velocity, q * cf - r * sf, (q * sf + r * cf) / ct]).astype(dtype)
+    rates = jnp.stack([nan, *velocity, *pitch_yaw_rates(cf, sf, ct, imu_rates[1], imu_rates[2])]).astype(dtype)
     return new, (measurement.astype(dtype), valid, rates)
