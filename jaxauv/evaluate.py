@@ -42,6 +42,20 @@ def step_final(axis: str, y0, yf):
     return np.float64(yf) - 2.0 * np.pi * np.round(d / (2.0 * np.pi))
 
 
+def step_finals(y0, yf):
+    """:func:`step_final` of every axis at once, on (..., 5) values in AXES order (only yaw's can move):
+    the setpoints ``yf`` the steps from ``y0`` are measured against.  NumPy or traced values."""
+    import jax
+
+    k = AXES.index("yaw")
+    yaw = step_final("yaw", y0[..., k:k + 1], yf[..., k:k + 1])
+    if isinstance(y0, jax.Array) or isinstance(yf, jax.Array):
+        import jax.numpy as jnp
+
+        return jnp.concatenate([yf[..., :k], yaw, yf[..., k + 1:]], axis=-1)
+    return np.concatenate([np.asarray(yf, np.float64)[..., :k], yaw, np.asarray(yf, np.float64)[..., k + 1:]], axis=-1)
+
+
 def axis_signal(traj, axis: str) -> np.ndarray:
     """The true (plant) signal an axis controls, SI: u, y, z, theta, psi."""
     field, i = AXIS_STATE[AXES.index(axis)]  # the same mapping perfect sensing uses

@@ -34,7 +34,7 @@ import numpy as np
 import optax
 
 from ._util import as_float, batch_options_key
-from .evaluate import step_final
+from .evaluate import step_finals
 from .jets import AXES
 from .metrics import step_info
 from .pid import Gains
@@ -244,10 +244,9 @@ def case_residuals(traj, targets: Targets, cfg: LossConfig, max_flow):
     y = axis_signals(traj)
     n = y.shape[0]
     dtype = y.dtype
-    yaw = AXES.index("yaw")
-    y0, yf = y[0], traj.setpoint[-1]
     # yaw against the heading the controller turns to (the short way, evaluate.step_final), as the hard check
-    yf = jnp.concatenate([yf[:yaw], step_final("yaw", y0[yaw:yaw + 1], yf[yaw:yaw + 1]), yf[yaw + 1:]])
+    y0 = y[0]
+    yf = step_finals(y0, traj.setpoint[-1])
     stepped = jnp.abs(yf - y0) > STEP_TOL
     band = targets.settling_band_pct.astype(dtype)
     soft = jax.vmap(lambda yk, a, b, bd: soft_step_info(traj.t, yk, a, b, width=cfg.width, settling_threshold=bd),
@@ -264,9 +263,7 @@ def case_residuals(traj, targets: Targets, cfg: LossConfig, max_flow):
     ref = jax.vmap(lambda o, ts, bd: reference_response(traj.t, m * o, m * ts, m * bd), out_axes=1)(
         targets.overshoot_pct, targets.settling_time_s, band)
     track = jnp.where(has_ts, z - ref, 0.0)
-    sp = traj.setpoint
-    sp = jnp.concatenate([sp[:, :yaw], step_final("yaw", y[:, yaw:yaw + 1], sp[:, yaw:yaw + 1]), sp[:, yaw + 1:]], 1)
-    hold = (y - sp) / jnp.asarray(HOLD_SCALE, dtype)
+    hold = (y - step_finals(y, traj.setpoint)) / jnp.asarray(HOLD_SCALE, dtype)
     w = lambda weight, count: math.sqrt(weight / count)  # noqa: E731 - sum of squares = weight x mean
     first = jnp.where(stepped, w(cfg.tracking_weight, n) * track, w(cfg.hold_weight, n) * hold)
     os_lim = 1.0 + m * jnp.where(jnp.isfinite(targets.overshoot_pct), targets.overshoot_pct, jnp.inf) / 100.0
@@ -692,10 +689,9 @@ def _hard_members(gains, vehicles, scenarios, keys, bands, vectorised=False, ski
         traj = rollout(v, gains, s, key=k, vectorised=vectorised, skip_far=skip_far,
                        batch_axis=_MEMBERS if skip_far else None)
         y = axis_signals(traj)
-        y0, yf = y[0], traj.setpoint[-1]
         # yaw is measured against the heading the controller turns to (the short way, evaluate.step_final)
-        yaw = AXES.index("yaw")
-        yf = jnp.concatenate([yf[:yaw], step_final("yaw", y0[yaw:yaw + 1], yf[yaw:yaw + 1]), yf[yaw + 1:]])
+        y0 = y[0]
+        yf = step_finals(y0, traj.setpoint[-1])
         info = jax.vmap(lambda yk, a, b, bd: step_info(traj.t, yk, a, b, settling_threshold=bd),
                         in_axes=(1, 0, 0, 0))(y, y0, yf, band / 100.0)
         stepped = jnp.abs(yf - y0) > STEP_TOL

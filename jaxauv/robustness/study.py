@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._util import batch_compiler_options
-from ..evaluate import AXIS_UNITS, step_final, step_tolerance
+from ..evaluate import AXIS_UNITS, step_final, step_finals, step_tolerance
 from ..jets import AXES
 from ..metrics import step_info
 from ..simulate import rollout
@@ -130,10 +130,9 @@ class Study:
         sc = scenario
         self.period = float(np.asarray(sc.control_period))
         self.ticks = sc.ticks
-        sp = np.broadcast_to(np.asarray(sc.setpoint, np.float64), (sc.ticks, 5))[-1].copy()
-        start = np.array([0.0, *np.asarray(sc.eta0, np.float64)[[1, 2, 4, 5]]])
-        sp[4] = step_final("yaw", start[4], sp[4])  # the heading the controller turns to, the short way
         raw = np.broadcast_to(np.asarray(sc.setpoint, np.float64), (sc.ticks, 5))[-1]
+        start = np.array([0.0, *np.asarray(sc.eta0, np.float64)[[1, 2, 4, 5]]])
+        sp = step_finals(start, raw)  # yaw: the heading the controller turns to, the short way
         self.stepped = tuple(a for k, a in enumerate(AXES)
                              if abs(sp[k] - start[k]) > step_tolerance(np.asarray(sc.setpoint).dtype, raw[k], start[k]))
         self.stride = max(1, -(-sc.ticks // ENVELOPE_TIMES))
