@@ -67,9 +67,8 @@ def _cpu_s():
 
 def main(argv=None):
     args = _args(argv)
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        os.environ["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={args.host_devices}").strip()
+    from jaxauv._util import request_host_devices
+    request_host_devices(args.host_devices)
     from importlib import resources
 
     import jax

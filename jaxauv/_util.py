@@ -17,6 +17,41 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def backend_started() -> bool:
+    """Whether XLA's backends exist already (after that, XLA_FLAGS is not read again)."""
+    from jax._src import xla_bridge  # no public spelling of this question in jax 0.10
+    return bool(xla_bridge.backends_are_initialized())
+
+
+def request_host_devices(n: int) -> bool:
+    """Ask XLA:CPU for ``n`` host devices (one per core) through XLA_FLAGS.
+
+    Only acts before the backend starts (importing :mod:`jaxauv` does not start it; the first
+    array does).  A device count the user set in XLA_FLAGS wins.  Returns whether the flag is in
+    force for this process; False means the process keeps the devices it has.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags:
+        return True
+    if n <= 1 or backend_started():
+        return False
+    os.environ["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={int(n)}").strip()
+    return True
+
+
+def host_devices_arg(argv, default: int = 1) -> int:
+    """The largest count given to ``--host-devices N`` or ``--host-devices N,M`` in ``argv`` (read before
+    argparse, so that a script can ask for the devices before anything starts the backend)."""
+    for i, a in enumerate(argv):
+        if a.startswith("--host-devices") and (a.startswith("--host-devices=") or i + 1 < len(argv)):
+            text = a.split("=", 1)[1] if "=" in a else argv[i + 1]
+            try:
+                return max(int(x) for x in text.split(","))
+            except ValueError:
+                return default  # argparse reports the bad value
+    return default
+
+
 def float_dtype():
     """The default float dtype: float64 when ``jax_enable_x64`` is on, else float32."""
     return jnp.result_type(float)

@@ -137,7 +137,9 @@ def make_controller(vehicle: Vehicle, gains: Gains, *, period=0.1, logic="hard",
     )
 
 
-_ANGULAR = jnp.array([axis == "yaw" for axis in AXES])
+# NumPy, not jnp: a module-level jnp array would start the XLA backend at import, before a caller
+# can ask for more host devices (the robustness study does)
+_ANGULAR = np.array([axis == "yaw" for axis in AXES])
 
 
 def _rate_mask(params: Controller):

@@ -18,6 +18,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .dynamics import PlantInput, PlantState, vector_field
 from .integrator import rk4_step
@@ -28,7 +29,10 @@ from .vehicle import Vehicle
 OPENLOOP_ROWS = ("+X", "+Y", "+Z", "+M", "+N")
 OPENLOOP_NU_INDEX = (0, 1, 2, 4, 5)
 #: Table V of the paper, SI units (m/s and rad/s).
-TABLE_V = jnp.array([0.2, 0.0375, 0.0406, jnp.deg2rad(6.25), jnp.deg2rad(5.26)])
+#: NumPy float32 (a module-level jnp array would start the XLA backend at import); the degrees are
+#: converted in float32 as jnp.deg2rad does, so the values are the same to the bit.
+TABLE_V = np.array([0.2, 0.0375, 0.0406, np.float32(6.25) * np.float32(np.pi / 180),
+                    np.float32(5.26) * np.float32(np.pi / 180)], np.float32)
 
 
 def openloop_response(vehicle: Vehicle, row: str, *, duration=40.0, dt=0.01):

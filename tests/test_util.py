@@ -1,11 +1,15 @@
 """The vectorisable elementary functions against NumPy's libm: sincos and wrap_angle."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxauv._util import sincos, wrap_angle
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # dense over a few turns, every multiple of pi/2 and the floats either side of +-pi
 _X = np.concatenate([np.linspace(-40.0, 40.0, 40001), 0.5 * np.pi * np.arange(-24, 25),
@@ -72,3 +76,46 @@ def test_materialise_keeps_every_bit_and_stops_recomputation():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
     grad = [jax.grad(lambda v: sum(jnp.sum(o) for o in outputs(v, store)))(xs) for store in (False, True)]
     np.testing.assert_allclose(np.asarray(grad[0]), np.asarray(grad[1]), rtol=1e-6)
+
+
+_IMPORT_ALL = r"""
+import importlib, os, pkgutil, sys
+import jaxauv
+for m in pkgutil.walk_packages(jaxauv.__path__, "jaxauv."):
+    importlib.import_module(m.name)
+from jaxauv._util import backend_started, request_host_devices
+started = backend_started()
+asked = request_host_devices(2)
+import jax
+print(started, asked, jax.device_count())
+"""
+
+
+def test_importing_jaxauv_starts_no_backend_so_host_devices_can_still_be_asked_for():
+    # The robustness study asks for one XLA device per core after importing the package; a module-level
+    # jnp array anywhere in jaxauv started the backend at import and left it one device.
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [_ROOT, env.get("PYTHONPATH", "")]))
+    env["JAX_PLATFORMS"] = "cpu"
+    out = subprocess.run([sys.executable, "-c", _IMPORT_ALL], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["False", "True", "2"]
+
+
+def test_request_host_devices_after_the_backend_started_changes_nothing(monkeypatch):
+    from jaxauv._util import backend_started, host_devices_arg, request_host_devices
+
+    jnp.zeros(1).block_until_ready()
+    assert backend_started()
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    assert request_host_devices(2) is False and "XLA_FLAGS" not in os.environ
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=3")
+    assert request_host_devices(2) is True  # the user's own count wins
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=3"
+    assert host_devices_arg(["--json", "--host-devices", "1,2"]) == 2
+    assert host_devices_arg(["--host-devices=4"], default=1) == 4
+    assert host_devices_arg(["--json"], default=2) == 2
+    assert host_devices_arg(["--host-devices"], default=1) == 1  # argparse reports the missing value

@@ -29,10 +29,9 @@ def register(sub) -> None:
 
 
 def _host_devices():
-    """On a CPU, one XLA device per core unless the user chose (read before the backend starts)."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        os.environ["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}").strip()
+    """On a CPU, one XLA device per core unless the user chose (before the backend starts)."""
+    from .._util import request_host_devices
+    request_host_devices(os.cpu_count() or 1)
 
 
 def cmd_robustness(args) -> None:
