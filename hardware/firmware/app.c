@@ -18,7 +18,8 @@
 
 static const proto_params_t proto_params = {JAXAUV_PROTOCOL_VERSION};
 static const fs_params_t fs_params = {300u};
-static const est_params_t est_params = JAXAUV_EST_PARAMS;
+/* not const: est_params.euler_rates follows the rate axes of the gains in use (est_follow_rates) */
+static est_params_t est_params = JAXAUV_EST_PARAMS;
 static const est_start_t est_start = JAXAUV_EST_START;
 static const float measurement0[5] = JAXAUV_MEASUREMENT0;
 static const ctl_params_t ctl_defaults = JAXAUV_CTL_PARAMS;
@@ -88,6 +89,7 @@ static void send_gains_ack(void)
     m.output_limit = app.gs.gains.output_limit;
     m.options = app.gs.gains.options;
     memcpy(m.command_tau_s, app.gs.gains.command_tau_s, sizeof m.command_tau_s);
+    m.rate_axes = app.gs.gains.rate_axes;
     m.crc = app.gs.crc;
     m.saved = app.gs.saved;
     uint8_t p[JAXAUV_MSG_GAINS_ACK_LEN];
@@ -116,6 +118,12 @@ static void failsafe_event(uint8_t event, uint8_t mode, uint16_t seq, fs_out_t *
     }
 }
 
+/* the estimator forms the Euler rates only while a controller axis reads them (their soft float is dear) */
+static void est_follow_rates(void)
+{
+    est_params.euler_rates = (uint8_t)(app.ctl_params.pid.rate[3] || app.ctl_params.pid.rate[4]);
+}
+
 /* one control period on raw readings: estimator, then (when the pumps may run) the controller */
 static void control_step(const est_in_t *in)
 {
@@ -130,6 +138,7 @@ static void control_step(const est_in_t *in)
         for (int i = 0; i < 5; i++) {
             ci.setpoint[i] = app.setpoint[i];
             ci.measurement[i] = app.measurement[i];
+            ci.rate[i] = eo.rate[i];
         }
         controller_step(&app.ctl_params, &app.ctl, &ci, &co);
         app.controller_ran = 1;
@@ -219,11 +228,12 @@ static void dispatch(const proto_frame_t *f)
         jaxauv_gains_set_t m;
         jaxauv_gains_set_unpack(f->payload, f->seq, &m);
         if (app.fs.state == JAXAUV_STATE_ARMED) { send_nak(f, JAXAUV_NAK_WRONG_STATE); break; }
-        if (!gs_valid(&m)) { send_nak(f, JAXAUV_NAK_INVALID_VALUE); break; }
+        if (!gs_valid(&app.gs_params, &m)) { send_nak(f, JAXAUV_NAK_INVALID_VALUE); break; }
         app.gs.gains = m;
         app.gs.crc = gs_crc(&m);
         app.gs.saved = 0;
         gs_apply(&m, &app.ctl_params);
+        est_follow_rates();
         controller_init(&app.ctl_params, &app.ctl, app.controller_ran ? app.measurement : measurement0);
         send_gains_ack();
         break;
@@ -257,9 +267,14 @@ void app_init(void)
     proto_init(&proto_params, &app.rx);
     fs_init(&fs_params, &app.fs);
     gs_from_params(&app.ctl_params, &app.gs_params.defaults);
+    /* the Kalman estimator's posterior velocity is the sway and heave rate; the raw fix has none */
+    app.gs_params.rate_axes_allowed = (uint8_t)(JAXAUV_RATE_AXIS_PITCH | JAXAUV_RATE_AXIS_YAW
+                                                | (est_params.estimator == 0 ? JAXAUV_RATE_AXIS_SWAY
+                                                                               | JAXAUV_RATE_AXIS_HEAVE : 0u));
     uint8_t block[GS_BLOCK_SIZE];
     gs_init(&app.gs_params, &app.gs, hal_flash_read(block, sizeof block) ? block : 0);
     gs_apply(&app.gs.gains, &app.ctl_params);
+    est_follow_rates();
     est_init(&est_params, &app.est, &est_start);
     controller_init(&app.ctl_params, &app.ctl, measurement0);
     for (int i = 0; i < 5; i++) app.measurement[i] = measurement0[i];

@@ -8,7 +8,9 @@ void controller_init(const ctl_params_t *p, ctl_state_t *s, const float *measure
 {
     float d0[FW_AXES];
     int use = p->derivative_on_measurement && measurement;
-    for (int i = 0; i < FW_AXES; i++) d0[i] = use && fw_isfinite(measurement[i]) ? -measurement[i] : 0.0f;
+    /* a rate axis's filter holds the filtered rate: 0 at rest */
+    for (int i = 0; i < FW_AXES; i++)
+        d0[i] = use && !p->pid.rate[i] && fw_isfinite(measurement[i]) ? -measurement[i] : 0.0f;
     pid_init(&p->pid, &s->pid, use ? d0 : 0);
     for (int i = 0; i < FW_AXES; i++) s->command[i] = 0.0f;
     s->faults = 0;
@@ -40,11 +42,13 @@ FW_RAMFUNC void controller_step(const ctl_params_t *p, ctl_state_t *s, const ctl
     for (int i = 0; i < FW_AXES; i++) {
         float e = in->setpoint[i] - in->measurement[i];
         if (i == YAW) e = fw_wrap_angle(e);
-        finite[i] = fw_isfinite(e);
+        /* a rate axis holds on a non-finite rate too (its other entries are never read: surge's is NaN) */
+        finite[i] = fw_isfinite(e) && (!p->pid.rate[i] || fw_isfinite(in->rate[i]));
         bad |= !finite[i];
         pin.error[i] = finite[i] ? e : 0.0f;
-        pin.derivative_input[i] = p->derivative_on_measurement ? (finite[i] ? -in->measurement[i] : 0.0f)
-                                                               : pin.error[i];
+        float y = p->pid.rate[i] ? in->rate[i] : in->measurement[i];
+        pin.derivative_input[i] = p->derivative_on_measurement || p->pid.rate[i] ? (finite[i] ? -y : 0.0f)
+                                                                                 : pin.error[i];
     }
     float old_integrator[FW_AXES], old_filter[FW_AXES]; /* (a whole pid_state_t copy is a byte-wise memcpy) */
     for (int i = 0; i < FW_AXES; i++) {

@@ -40,6 +40,7 @@ typedef struct {
 typedef struct {
     float setpoint[FW_AXES];    /* surge [m/s], sway [m], heave [m], pitch [rad], yaw [rad] */
     float measurement[FW_AXES];
+    float rate[FW_AXES];        /* the measurement's rates (est_out_t.rate) [unit/s]: read on pid.rate axes only */
 } ctl_in_t;
 
 typedef struct {

@@ -296,7 +296,7 @@ FW_RAMFUNC static void kalman_cov(const est_params_t *p, const est_state_t *s, i
 }
 
 FW_RAMFUNC static void kalman_step(const est_params_t *p, est_state_t *s, const float z[2], const float a[2], int ok,
-                        float position[2])
+                        float position[2], float velocity[2])
 {
     kalman_cov_t cov[2];
     kalman_cov(p, s, 0, ok, &cov[0]);
@@ -316,6 +316,7 @@ FW_RAMFUNC static void kalman_step(const est_params_t *p, est_state_t *s, const 
             xp = x[0] + cov[i].g0 * innov; xv = x[1] + cov[i].g1 * innov;
         }
         position[i] = xp;
+        velocity[i] = xv; /* the posterior velocity, before the prediction */
         float T = p->kalman_period;
         x[0] = (xp + T * xv) + s->k_htt[i] * a[i];
         x[1] = xv + T * a[i];
@@ -386,13 +387,26 @@ FW_RAMFUNC void est_step(const est_params_t *p, est_state_t *s, const est_in_t *
     }
     FW_MARK(FW_MARK_EST_TRIANGULATE);
     float estimate[2];
+    const float nan = fw_from_bits(0x7fc00000u); /* JAX's NaN */
+    out->rate[0] = nan;
     if (p->estimator == 0) {
         float accel[2];
         body_to_earth_yz(&c, in->accel[0], in->accel[1], in->accel[2], &accel[0], &accel[1]);
-        kalman_step(p, s, s->fix, accel, valid, estimate);
+        kalman_step(p, s, s->fix, accel, valid, estimate, &out->rate[1]);
     } else {
         estimate[0] = s->fix[0];
         estimate[1] = s->fix[1];
+        out->rate[1] = out->rate[2] = nan;
+    }
+    if (p->euler_rates) {
+        /* jaxauv.filters.pitch_yaw_rates at the estimated attitude (its roll and pitch sincos, formed above):
+         * q cos(phi) - r sin(phi), (q sin(phi) + r cos(phi)) / guard_cos(cos(theta)), in that order */
+        float q = in->rates[1], r = in->rates[2], ct = c.ct;
+        if (fw_lt(fw_absf(ct), 0x1.0624dep-10f)) ct = fw_lt(ct, 0.0f) ? -0x1.0624dep-10f : 0x1.0624dep-10f;
+        out->rate[3] = q * c.cf - r * c.sf;
+        out->rate[4] = (q * c.sf + r * c.cf) / ct;
+    } else {
+        out->rate[3] = out->rate[4] = nan;
     }
     FW_MARK(FW_MARK_EST_FUSION);
     s->estimate[0] = estimate[0];

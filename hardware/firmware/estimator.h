@@ -29,6 +29,8 @@ typedef struct {
     float kalman_r[2];       /* sonar position std [m] */
     float kalman_period;     /* [s] */
     uint32_t sonar_every;    /* sonar update period [ticks] */
+    uint8_t euler_rates;     /* 1: est_out_t.rate carries the pitch and yaw rates (a controller axis takes its
+                              * derivative from them); 0: NaN there, and their float operations are skipped */
 } est_params_t;
 
 typedef struct {
@@ -77,6 +79,10 @@ typedef struct {
     float fix[2];         /* this tick's (or the held) fix [m] */
     uint8_t fix_valid;
     float filtered[FW_SONARS]; /* ranges after the Hampel filter [m] */
+    /* the measurement's rates, as jaxauv.sensors.SensorInfo.rate: NaN for surge, the Kalman posterior velocity
+     * for sway and heave [m/s] (NaN with the raw estimator), the gyro's pitch and yaw rates at the estimated
+     * attitude [rad/s] (NaN unless euler_rates) */
+    float rate[5];
 } est_out_t;
 
 void est_init(const est_params_t *p, est_state_t *s, const est_start_t *start);

@@ -8,9 +8,12 @@ uint16_t gs_crc(const jaxauv_gains_set_t *g)
     return jaxauv_crc16(0xFFFFu, payload, JAXAUV_MSG_GAINS_SET_LEN);
 }
 
-int gs_valid(const jaxauv_gains_set_t *g)
+int gs_valid(const gs_params_t *p, const jaxauv_gains_set_t *g)
 {
     if (!jaxauv_gains_set_valid(g) || !(g->period_s > 0.0f) || !(g->output_limit > 0.0f)) return 0;
+    /* a rate is the measurement's derivative: as jaxauv.controller, only with derivative on measurement */
+    if (g->rate_axes & ~p->rate_axes_allowed) return 0;
+    if (g->rate_axes && !(g->options & JAXAUV_OPTION_DERIVATIVE_ON_MEASUREMENT)) return 0;
     for (int i = 0; i < FW_AXES; i++) {
         float nts = g->N[i] * g->period_s;
         if (!(nts > 0.0f && nts < 2.0f)) return 0;
@@ -28,7 +31,7 @@ void gs_init(const gs_params_t *p, gs_state_t *s, const uint8_t *block)
         && jaxauv_crc16(0xFFFFu, block, GS_BLOCK_SIZE - 2u) == jaxauv_get_u16(block + GS_BLOCK_SIZE - 2u)) {
         jaxauv_gains_set_t g;
         jaxauv_gains_set_unpack(block + 6, 0, &g);
-        if (gs_valid(&g)) {
+        if (gs_valid(p, &g)) {
             s->gains = g;
             s->saved = 1;
         }
@@ -60,7 +63,10 @@ void gs_apply(const jaxauv_gains_set_t *g, ctl_params_t *c)
     c->actuation = (g->options & JAXAUV_OPTION_ACTUATION_THRUST) != 0;
     c->pid.form = (g->options & JAXAUV_OPTION_FORM_PARALLEL) == 0;
     c->command_filter = (g->options & JAXAUV_OPTION_COMMAND_FILTER) != 0;
-    for (int i = 0; i < FW_AXES; i++) c->command_tau[i] = g->command_tau_s[i];
+    for (int i = 0; i < FW_AXES; i++) {
+        c->command_tau[i] = g->command_tau_s[i];
+        c->pid.rate[i] = (g->rate_axes >> i) & 1u; /* RATE_AXIS bits are 1 << the axis's index */
+    }
 }
 
 void gs_from_params(const ctl_params_t *c, jaxauv_gains_set_t *g)
@@ -81,4 +87,6 @@ void gs_from_params(const ctl_params_t *c, jaxauv_gains_set_t *g)
                            | (c->actuation ? JAXAUV_OPTION_ACTUATION_THRUST : 0u)
                            | (c->pid.form ? 0u : JAXAUV_OPTION_FORM_PARALLEL)
                            | (c->command_filter ? JAXAUV_OPTION_COMMAND_FILTER : 0u));
+    g->rate_axes = 0;
+    for (int i = 0; i < FW_AXES; i++) g->rate_axes = (uint8_t)(g->rate_axes | (c->pid.rate[i] ? 1u << i : 0u));
 }

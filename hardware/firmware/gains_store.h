@@ -9,13 +9,14 @@
 #include "jaxauv_protocol.h"
 
 #define GS_MAGIC 0x4A584753u /* "SGXJ" */
-/* 2: the GAINS_SET payload of protocol 2 (with the command low-pass); a block of another version is
- * refused (the compiled-in defaults are used, saved = 0), never migrated */
-#define GS_VERSION 2u
+/* 3: the GAINS_SET payload of protocol 3 (the command low-pass, then the rate axes); a block of another
+ * version is refused (the compiled-in defaults are used, saved = 0), never migrated */
+#define GS_VERSION 3u
 #define GS_BLOCK_SIZE (4u + 2u + JAXAUV_MSG_GAINS_SET_LEN + 2u)
 
 typedef struct {
     jaxauv_gains_set_t defaults; /* compiled-in gains */
+    uint8_t rate_axes_allowed;   /* RATE_AXIS bits the estimator has rates for (sway and heave: Kalman only) */
 } gs_params_t;
 
 typedef struct {
@@ -29,8 +30,8 @@ void gs_init(const gs_params_t *p, gs_state_t *s, const uint8_t *block);
 /* CRC of a gains payload, as GAINS_ACK reports it */
 uint16_t gs_crc(const jaxauv_gains_set_t *g);
 /* 1 when the gains are finite, N Ts in (0, 2), period and limit > 0, tau in [0, 60] s (all 0 without the
- * command_filter option) */
-int gs_valid(const jaxauv_gains_set_t *g);
+ * command_filter option), the rate axes among p->rate_axes_allowed and only with derivative on measurement */
+int gs_valid(const gs_params_t *p, const jaxauv_gains_set_t *g);
 /* the flash block for the gains in use */
 void gs_encode(const gs_state_t *s, uint8_t block[GS_BLOCK_SIZE]);
 /* the gains into the controller's parameters (the switching table and pump limits stay) */

@@ -24,14 +24,16 @@ FW_RAMFUNC void pid_step(const pid_params_t *p, pid_state_t *s, const pid_in_t *
     for (int i = 0; i < FW_AXES; i++) {
         float e = in->error[i];
         float diff = in->derivative_input[i] - s->filter[i];
-        if (p->angular[i]) diff = fw_wrap_angle(diff);
-        float d_path = s->dn[i] * diff; /* (D N) diff */
+        int wrap = p->angular[i] && !p->rate[i]; /* a rate is not an angle: nothing of a rate axis is wrapped */
+        if (wrap) diff = fw_wrap_angle(diff);
+        float filter = s->filter[i] + s->nts[i] * diff; /* x_f[k+1], the filtered rate on a rate axis */
+        /* (D N) diff, or on a rate axis D x_f[k+1] (jaxauv.pid: D (x_f + N Ts diff), the same filter sum) */
+        float d_path = p->rate[i] ? p->D[i] * filter : s->dn[i] * diff;
         float raw = p->form ? p->P[i] * ((e + s->integrator[i]) + d_path)
                             : (p->P[i] * e + s->integrator[i]) + d_path;
         float limit = p->output_limit[i];
         out->u[i] = fw_clipf(raw, -limit, limit);
-        float filter = s->filter[i] + s->nts[i] * diff;
-        if (p->angular[i]) filter = fw_wrap_angle(filter);
+        if (wrap) filter = fw_wrap_angle(filter);
         s->filter[i] = filter;
         /* I = 0: the integrand is a zero (the error is finite) and x + (+-0) = x for a finite x that
          * is not -0, whatever the anti-windup makes of that zero */

@@ -16,18 +16,20 @@ typedef struct {
     uint8_t form;                /* 0 parallel, 1 ideal */
     uint8_t anti_windup;         /* clamping anti-windup on/off */
     uint8_t angular[FW_AXES];    /* 1 where the derivative input is an angle (yaw): differences wrapped */
+    uint8_t rate[FW_AXES];       /* 1 where the derivative input is a measured rate, -y' [error unit/s]:
+                                  * the filter state is the filtered rate, the D path D x_f[k+1], no wrap */
 } pid_params_t;
 
 typedef struct {
     float integrator[FW_AXES]; /* x_i [output units] */
-    float filter[FW_AXES];     /* x_f [error units] */
+    float filter[FW_AXES];     /* x_f [error units]; on a rate axis the filtered rate [error units/s] */
     /* derived from the parameters by pid_init / pid_refresh: D N, I Ts, N Ts (as pid_step groups them) */
     float dn[FW_AXES], its[FW_AXES], nts[FW_AXES];
 } pid_state_t;
 
 typedef struct {
     float error[FW_AXES];
-    float derivative_input[FW_AXES]; /* the error, or -measurement (derivative on measurement) */
+    float derivative_input[FW_AXES]; /* the error, or -measurement (derivative on measurement), or -rate on a rate axis */
 } pid_in_t;
 
 typedef struct {

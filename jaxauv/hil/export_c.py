@@ -31,8 +31,11 @@ import numpy as np
 
 from .messages import MAX_COMMAND_TAU_S
 
+AXES = ("surge", "sway", "heave", "pitch", "yaw")  # jaxauv.jets.AXES (that module imports jax)
+
 MAGIC = 0x5647584A  # "JXGV"
-VERSION = 2  # 2: the command low-pass (command_filter, command_tau) in the header
+VERSION = 3  # 2: the command low-pass (command_filter, command_tau) in the header; 3: the derivative from the
+#: measured rate (rate_axes in the header, the estimator's and the controller's rates in each record)
 MIN_TICKS = 2000
 ESTIMATORS_C = {"kalman": 0, "raw": 2}
 #: XLA flags under which the JAX float32 arithmetic is the C's, operation for operation: the backend at
@@ -44,7 +47,8 @@ XLA_EXACT_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_max_isa=AVX"
 CTL_PARAMS = [("P", 5, "f"), ("I", 5, "f"), ("D", 5, "f"), ("N", 5, "f"), ("table", 70, "f"),
               ("max_flow", 1, "f"), ("period", 1, "f"), ("output_limit", 5, "f"),
               ("mixer", 1, "u"), ("actuation", 1, "u"), ("form", 1, "u"), ("anti_windup", 1, "u"),
-              ("derivative_on_measurement", 1, "u"), ("command_filter", 1, "u"), ("command_tau", 5, "f")]
+              ("derivative_on_measurement", 1, "u"), ("command_filter", 1, "u"), ("command_tau", 5, "f"),
+              ("rate_axes", 5, "u")]
 EST_PARAMS = [("estimator", 1, "u"), ("attitude_filter", 1, "u"), ("attitude_gain", 1, "f"),
               ("attitude_period", 1, "f"), ("hampel_n_sigma", 1, "f"), ("hampel_lower", 1, "f"),
               ("hampel_upper", 1, "f"), ("hampel_floor", 1, "f"), ("angles", 3, "f"), ("mounts", 9, "f"),
@@ -61,8 +65,8 @@ HEADER = ([("magic", 1, "u"), ("version", 1, "u"), ("ticks", 1, "u"), ("sonars",
 RECORD = [("raw_attitude", 3, "f"), ("raw_rates", 3, "f"), ("raw_accel", 3, "f"), ("raw_ranges", 3, "f"),
           ("raw_echo", 3, "u"), ("raw_surge", 1, "f"),
           ("est_measurement", 5, "f"), ("est_fix", 2, "f"), ("est_fix_valid", 1, "u"), ("est_kalman_mean", 4, "f"),
-          ("est_kalman_cov", 8, "f"), ("est_attitude", 3, "f"), ("est_hampel_last", 3, "f"),
-          ("ctl_setpoint", 5, "f"), ("ctl_measurement", 5, "f"),
+          ("est_kalman_cov", 8, "f"), ("est_attitude", 3, "f"), ("est_hampel_last", 3, "f"), ("est_rate", 5, "f"),
+          ("ctl_setpoint", 5, "f"), ("ctl_measurement", 5, "f"), ("ctl_rate", 5, "f"),
           ("ctl_flows", 7, "f"), ("ctl_integrator", 5, "f"), ("ctl_filter", 5, "f"), ("ctl_command", 5, "f"),
           ("ctl_faults", 1, "i")]
 
@@ -80,9 +84,10 @@ def check_supported(scenario):
     if scenario.logic != "hard":
         raise ValueError("[controller] logic: the firmware runs the hard switching logic only, got "
                          f"{scenario.logic!r}")
-    if any(scenario.derivative_from_rate):
-        raise ValueError("[controller] derivative_from_rate: the firmware differences the estimate; it has no "
-                         "derivative from the measured rate")
+    rate = scenario.derivative_from_rate
+    if (rate[1] or rate[2]) and (scenario.sensors is None or scenario.sensors.estimator != "kalman"):
+        raise ValueError("[controller] derivative_from_rate: the firmware's sway and heave rates are the Kalman "
+                         "velocity; they need [sensors] estimator = \"kalman\"")
     if scenario.command_filter is not None:
         taus = np.broadcast_to(np.asarray(scenario.command_filter, np.float64), (5,))
         if not np.all(np.isfinite(taus) & (taus >= 0) & (taus <= MAX_COMMAND_TAU_S)):
@@ -136,6 +141,13 @@ def golden_schedule(scenario, ticks):
     inj["no_echo"][burst] = True
     # the BNO055 reports heading in [0, 360) deg: from tick 1000 on, a negative yaw reads 2 pi higher
     inj["yaw_0_360"] = idx >= 1000
+    # controller rate inputs (read on the derivative_from_rate axes only): a NaN, then an inf, on one rate axis
+    inj["rate_nan"] = np.zeros((ticks, 5), bool)
+    inj["rate_inf"] = np.zeros((ticks, 5), bool)
+    for k in idx[idx % 89 == 30]:
+        inj["rate_nan"][k, 1 + (k // 89) % 4] = True
+    for k in idx[idx % 143 == 70]:
+        inj["rate_inf"][k, 1 + (k // 143) % 4] = True
     return sp, inj
 
 
@@ -196,7 +208,8 @@ def golden_run(vehicle, gains, scenario, key, setpoints, inj):
             sens, (meas, info) = sensors_estimate(sensors, sens, raw, pipe)
             sp_c = jnp.where(inj["sp_inf"], jnp.inf, _heading_frame(sp))
             meas_c = jnp.where(inj["meas_nan"], jnp.nan, _heading_frame(meas))
-            ctrl, flows = controller_step(params, ctrl, sp_c, meas_c)
+            rate_c = jnp.where(inj["rate_nan"], jnp.nan, jnp.where(inj["rate_inf"], -jnp.inf, info.rate))
+            ctrl, flows = controller_step(params, ctrl, sp_c, meas_c, rate_c if params.uses_rate else None)
             nxt = pipe_substeps(consts, plant, PlantInput(flow_command=flows, current=current), dt,
                                 scenario.substeps, wall)[0]  # the closed loop in the pipe, as simulate runs it
             out = dict(raw_attitude=raw.imu.attitude, raw_rates=raw.imu.rates, raw_accel=raw.imu.accel,
@@ -204,8 +217,8 @@ def golden_run(vehicle, gains, scenario, key, setpoints, inj):
                        raw_echo=raw.echo.astype(jnp.uint32), raw_surge=raw.surge.astype(jnp.float32)[None],
                        est_measurement=meas, est_fix=info.fix, est_fix_valid=info.fix_valid.astype(jnp.uint32)[None],
                        est_kalman_mean=sens.kalman.mean.reshape(4), est_kalman_cov=sens.kalman.cov.reshape(8),
-                       est_attitude=sens.attitude, est_hampel_last=sens.hampel.last,
-                       ctl_setpoint=sp_c, ctl_measurement=meas_c, ctl_flows=flows,
+                       est_attitude=sens.attitude, est_hampel_last=sens.hampel.last, est_rate=info.rate,
+                       ctl_setpoint=sp_c, ctl_measurement=meas_c, ctl_rate=rate_c, ctl_flows=flows,
                        ctl_integrator=ctrl.pid.integrator, ctl_filter=ctrl.pid.filter, ctl_command=ctrl.command,
                        ctl_faults=ctrl.faults[None])
             return (nxt, ctrl, sens), out
@@ -259,6 +272,7 @@ def _header_values(params, ctrl0, sens0, sensors, pipe_radius, ticks, measuremen
              # None (no filter) is a flag, not tau = 0: the two differ in the sign of a zero command
              command_filter=int(params.command_tau is not None),
              command_tau=f32(np.zeros(5) if params.command_tau is None else params.command_tau),
+             rate_axes=np.asarray(params.derivative_from_rate, np.uint32),
              estimator=ESTIMATORS_C[sensors.estimator], attitude_filter=int(att is not None),
              attitude_gain=f32(1.0 if att is None else att.gain), attitude_period=f32(0.1 if att is None else att.period),
              hampel_n_sigma=f32(sensors.hampel.n_sigma), hampel_lower=f32(sensors.hampel.lower),
@@ -332,7 +346,8 @@ def gains_header(header: dict, source: str) -> str:
         f"    .pid = {{ .P = {_c_list(h['P'])}, .I = {_c_list(h['I'])}, \\",
         f"             .D = {_c_list(h['D'])}, .N = {_c_list(h['N'])}, \\",
         f"             .period = {_c_float(h['period'][0])}, .output_limit = {_c_list(h['output_limit'])}, \\",
-        f"             .form = {h['form']}u, .anti_windup = {h['anti_windup']}u, .angular = {{0, 0, 0, 0, 1}} }}, \\",
+        f"             .form = {h['form']}u, .anti_windup = {h['anti_windup']}u, .angular = {{0, 0, 0, 0, 1}}, \\",
+        f"             .rate = {{{', '.join(f'{int(x)}u' for x in h['rate_axes'])}}} }}, \\",
         f"    .table = {{ {rows} }}, \\".replace("\n", " \\\n"),
         f"    .max_flow = {_c_float(h['max_flow'][0])}, .mixer = {h['mixer']}u, .actuation = {h['actuation']}u, \\",
         f"    .derivative_on_measurement = {h['derivative_on_measurement']}u, \\",
@@ -350,7 +365,7 @@ def gains_header(header: dict, source: str) -> str:
         f"    .max_range = {_c_float(h['max_range'][0])}, .min_quality = {_c_float(h['min_quality'][0])}, \\",
         f"    .bias_correction = {_c_list(h['bias_correction'])}, .kalman_q = {_c_list(h['kalman_q'])}, \\",
         f"    .kalman_r = {_c_list(h['kalman_r'])}, .kalman_period = {_c_float(h['kalman_period'][0])}, \\",
-        f"    .sonar_every = {h['sonar_every']}u }}",
+        f"    .sonar_every = {h['sonar_every']}u, .euler_rates = {int(h['rate_axes'][3] or h['rate_axes'][4])}u }}",
         "",
         "/* est_start_t initialiser: the declared start of the run (estimator.h) */",
         "#define JAXAUV_EST_START { \\",
@@ -378,6 +393,7 @@ def export(vehicle, gains, scenario, seed, ticks, source):
     meas0 = initial_states(vehicle, gains, scenario, jax.random.key(seed))[2]
     hv = _header_values(params, ctrl0, sens0, scenario.sensors, scenario.pipe.radius, ticks, meas0)
     flows = rec["ctl_flows"]
+    rate_axes = np.asarray(params.derivative_from_rate, bool)
     if not np.all(np.isfinite(flows)):
         raise ValueError("golden run produced non-finite pump flows; nothing written")
     summary = {
@@ -390,7 +406,12 @@ def export(vehicle, gains, scenario, seed, ticks, source):
         "fix_invalid_ticks": int(np.sum(rec["est_fix_valid"] == 0)),
         "yaw_wrap_crossings": int(np.sum(np.abs(np.diff(rec["ctl_measurement"][:, 4])) > math.pi)),
         "nonfinite_controller_inputs": int(np.sum(~np.isfinite(rec["ctl_setpoint"]).all(1)
-                                                | ~np.isfinite(rec["ctl_measurement"]).all(1))),
+                                                | ~np.isfinite(rec["ctl_measurement"]).all(1)
+                                                | ~np.isfinite(rec["ctl_rate"][:, rate_axes]).all(1))),
+        "derivative_from_rate": [a for a, on in zip(AXES, params.derivative_from_rate) if on],
+        # ticks a rate axis held on a non-finite rate alone (its error finite)
+        "nonfinite_rate_ticks": int(np.sum((~np.isfinite(rec["ctl_rate"][:, rate_axes])).any(1)
+                                         & np.isfinite(rec["ctl_setpoint"] - rec["ctl_measurement"]).all(1))),
         "record_words": _words(RECORD), "header_words": _words(HEADER),
     }
     return gains_header(hv, source), golden_bytes(hv, rec), summary

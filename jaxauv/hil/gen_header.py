@@ -137,6 +137,7 @@ def render() -> str:
     out += _enum("MODE", M.MODE, "ARM.mode, STATUS.mode")
     out += _enum("SENSOR_FLAG", M.SENSOR_FLAGS, "SENSORS.flags bits")
     out += _enum("OPTION", M.GAIN_OPTIONS, "GAINS_SET.options bits")
+    out += _enum("RATE_AXIS", M.RATE_AXES, "GAINS_SET.rate_axes bits (1 << the axis's index)")
     out += [
         "/* CRC-16/MCRF4XX: reflected 0x1021, init 0xFFFF, no final xor; \"123456789\" -> 0x6F91 */",
         "static inline uint16_t jaxauv_crc16_byte(uint16_t crc, uint8_t byte)",

@@ -24,9 +24,10 @@ from __future__ import annotations
 
 import dataclasses
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 """Version byte of every frame header; a peer with another version is refused.  2: GAINS_SET and
-GAINS_ACK carry the command low-pass (``command_tau_s`` and the ``command_filter`` option bit)."""
+GAINS_ACK carry the command low-pass (``command_tau_s`` and the ``command_filter`` option bit).  3: and the
+axes whose derivative comes from the measured rate (``rate_axes``)."""
 
 HEADER_FORMAT = "<BBHB"
 """version u8 | msg_id u8 | seq u16 | len u8 (payload length in bytes)."""
@@ -120,6 +121,9 @@ SENSOR_FLAGS = {"imu_stale": 1, "surge_valid": 2, "armed": 4, "failsafe": 8}
 #: command_filter unset: no command low-pass, the paper's controller, and command_tau_s must be all zero)
 GAIN_OPTIONS = {"anti_windup": 1, "derivative_on_measurement": 2, "mixer_desaturate": 4, "actuation_thrust": 8,
                 "form_parallel": 16, "command_filter": 32}
+#: GAINS_SET.rate_axes bits, 1 << the axis's index in AXES: the axes whose derivative is taken from the measured
+#: rate (the controller's derivative_from_rate); surge has no measured rate and its bit (1) is refused
+RATE_AXES = {"sway": 2, "heave": 4, "pitch": 8, "yaw": 16}
 #: the largest command low-pass time constant the link carries [s]
 MAX_COMMAND_TAU_S = 60.0
 
@@ -133,6 +137,8 @@ _GAINS_FIELDS = (
     Field("options", "u8", 1, "-", "GAIN_OPTIONS bits"),
     Field("command_tau_s", "f32", N_AXES, "s", "command low-pass time constants (0 passes the PID output "
           "through); all 0 without the command_filter option", low=0.0, high=MAX_COMMAND_TAU_S),
+    Field("rate_axes", "u8", 1, "-", "RATE_AXES bits: the axes whose derivative is the filtered measured rate "
+          "(needs the derivative_on_measurement option; sway and heave need the Kalman estimator)"),
 )
 
 MESSAGES: tuple[MessageDef, ...] = (

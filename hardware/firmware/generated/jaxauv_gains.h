@@ -7,7 +7,8 @@
     .pid = { .P = {0x1.a666660000000p+3f, 0x1.01eb860000000p+4f, 0x1.e666660000000p+4f, 0x1.e07ae20000000p+4f, 0x1.b533340000000p+6f}, .I = {0x1.a000000000000p+1f, 0x1.bb7b6c0000000p-8f, 0.0f, 0x1.e8b43a0000000p+0f, 0x1.36e2ec0000000p-2f}, \
              .D = {0x1.21eb860000000p+2f, 0x1.380a3e0000000p+6f, 0x1.0e00000000000p+7f, 0x1.98cccc0000000p+5f, 0x1.5533340000000p+7f}, .N = {0x1.11eb860000000p+0f, 0x1.b86c220000000p-1f, 0x1.11eb860000000p+1f, 0x1.6a8f5c0000000p+3f, 0x1.a116880000000p+2f}, \
              .period = 0x1.9999980000000p-4f, .output_limit = {0x1.0000000000000p+0f, 0x1.0000000000000p+0f, 0x1.0000000000000p+0f, 0x1.0000000000000p+0f, 0x1.0000000000000p+0f}, \
-             .form = 0u, .anti_windup = 1u, .angular = {0, 0, 0, 0, 1} }, \
+             .form = 0u, .anti_windup = 1u, .angular = {0, 0, 0, 0, 1}, \
+             .rate = {0u, 0u, 0u, 0u, 0u} }, \
     .table = { {0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0x1.0000000000000p+0f}, \
         {0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f}, \
         {0x1.ae89fa0000000p-1f, 0.0f, 0x1.0000000000000p+0f, 0x1.ae89fa0000000p-1f, 0.0f, 0x1.0000000000000p+0f, 0.0f}, \
@@ -34,7 +35,7 @@
     .max_range = 0x1.0000000000000p+1f, .min_quality = 0x1.47ae140000000p-6f, \
     .bias_correction = {0.0f, 0.0f}, .kalman_q = {0x1.47ae140000000p-6f, 0x1.47ae140000000p-6f}, \
     .kalman_r = {0x1.0624de0000000p-9f, 0x1.0624de0000000p-9f}, .kalman_period = 0x1.99999a0000000p-4f, \
-    .sonar_every = 1u }
+    .sonar_every = 1u, .euler_rates = 0u }
 
 /* est_start_t initialiser: the declared start of the run (estimator.h) */
 #define JAXAUV_EST_START { \

@@ -9,7 +9,7 @@
 #include <stdint.h>
 #include <string.h>
 
-#define JAXAUV_PROTOCOL_VERSION 2u
+#define JAXAUV_PROTOCOL_VERSION 3u
 #define JAXAUV_HEADER_SIZE 5u
 #define JAXAUV_CRC_SIZE 2u
 #define JAXAUV_MAX_PAYLOAD 255u
@@ -61,6 +61,12 @@
 #define JAXAUV_OPTION_ACTUATION_THRUST 8u
 #define JAXAUV_OPTION_FORM_PARALLEL 16u
 #define JAXAUV_OPTION_COMMAND_FILTER 32u
+
+/* GAINS_SET.rate_axes bits (1 << the axis's index) */
+#define JAXAUV_RATE_AXIS_SWAY 2u
+#define JAXAUV_RATE_AXIS_HEAVE 4u
+#define JAXAUV_RATE_AXIS_PITCH 8u
+#define JAXAUV_RATE_AXIS_YAW 16u
 
 /* CRC-16/MCRF4XX: reflected 0x1021, init 0xFFFF, no final xor; "123456789" -> 0x6F91 */
 static inline uint16_t jaxauv_crc16_byte(uint16_t crc, uint8_t byte)
@@ -387,8 +393,8 @@ static inline int jaxauv_disarm_valid(const jaxauv_disarm_t *m)
 
 /* GAINS_SET (id 7, host->due): Gains and options for the onboard controller (disarmed only). */
 #define JAXAUV_MSG_GAINS_SET_ID 7u
-#define JAXAUV_MSG_GAINS_SET_LEN 109u
-#define JAXAUV_MSG_GAINS_SET_CRC_EXTRA 0xAFu
+#define JAXAUV_MSG_GAINS_SET_LEN 110u
+#define JAXAUV_MSG_GAINS_SET_CRC_EXTRA 0xCCu
 typedef struct {
     uint16_t seq; /* header sequence number */
     float P[5]; /* [1/error unit] proportional gains, AXES order */
@@ -399,6 +405,7 @@ typedef struct {
     float output_limit; /* [-] PID output saturation, fraction of full flow */
     uint8_t options; /* [-] GAIN_OPTIONS bits */
     float command_tau_s[5]; /* [s] command low-pass time constants (0 passes the PID output through); all 0 without the command_filter option */
+    uint8_t rate_axes; /* [-] RATE_AXES bits: the axes whose derivative is the filtered measured rate (needs the derivative_on_measurement option; sway and heave need the Kalman estimator) */
 } jaxauv_gains_set_t;
 
 static inline void jaxauv_gains_set_pack(const jaxauv_gains_set_t *m, uint8_t *p)
@@ -431,6 +438,7 @@ static inline void jaxauv_gains_set_pack(const jaxauv_gains_set_t *m, uint8_t *p
     jaxauv_put_f32(p + 97, m->command_tau_s[2]);
     jaxauv_put_f32(p + 101, m->command_tau_s[3]);
     jaxauv_put_f32(p + 105, m->command_tau_s[4]);
+    jaxauv_put_u8(p + 109, m->rate_axes);
 }
 
 static inline void jaxauv_gains_set_unpack(const uint8_t *p, uint16_t seq, jaxauv_gains_set_t *m)
@@ -464,6 +472,7 @@ static inline void jaxauv_gains_set_unpack(const uint8_t *p, uint16_t seq, jaxau
     m->command_tau_s[2] = jaxauv_get_f32(p + 97);
     m->command_tau_s[3] = jaxauv_get_f32(p + 101);
     m->command_tau_s[4] = jaxauv_get_f32(p + 105);
+    m->rate_axes = jaxauv_get_u8(p + 109);
 }
 
 /* 1 when every field is in range (finite floats, bools 0/1, declared limits), else 0 */
@@ -539,8 +548,8 @@ static inline int jaxauv_gains_get_valid(const jaxauv_gains_get_t *m)
 
 /* GAINS_ACK (id 9, due->host): The gains in use, read back. */
 #define JAXAUV_MSG_GAINS_ACK_ID 9u
-#define JAXAUV_MSG_GAINS_ACK_LEN 112u
-#define JAXAUV_MSG_GAINS_ACK_CRC_EXTRA 0xDBu
+#define JAXAUV_MSG_GAINS_ACK_LEN 113u
+#define JAXAUV_MSG_GAINS_ACK_CRC_EXTRA 0x90u
 typedef struct {
     uint16_t seq; /* header sequence number */
     float P[5]; /* [1/error unit] proportional gains, AXES order */
@@ -551,6 +560,7 @@ typedef struct {
     float output_limit; /* [-] PID output saturation, fraction of full flow */
     uint8_t options; /* [-] GAIN_OPTIONS bits */
     float command_tau_s[5]; /* [s] command low-pass time constants (0 passes the PID output through); all 0 without the command_filter option */
+    uint8_t rate_axes; /* [-] RATE_AXES bits: the axes whose derivative is the filtered measured rate (needs the derivative_on_measurement option; sway and heave need the Kalman estimator) */
     uint16_t crc; /* [-] CRC-16/MCRF4XX of the gains payload (the fields above) */
     uint8_t saved; /* [-] whether they are the ones in the flash store */
 } jaxauv_gains_ack_t;
@@ -585,8 +595,9 @@ static inline void jaxauv_gains_ack_pack(const jaxauv_gains_ack_t *m, uint8_t *p
     jaxauv_put_f32(p + 97, m->command_tau_s[2]);
     jaxauv_put_f32(p + 101, m->command_tau_s[3]);
     jaxauv_put_f32(p + 105, m->command_tau_s[4]);
-    jaxauv_put_u16(p + 109, m->crc);
-    jaxauv_put_u8(p + 111, m->saved);
+    jaxauv_put_u8(p + 109, m->rate_axes);
+    jaxauv_put_u16(p + 110, m->crc);
+    jaxauv_put_u8(p + 112, m->saved);
 }
 
 static inline void jaxauv_gains_ack_unpack(const uint8_t *p, uint16_t seq, jaxauv_gains_ack_t *m)
@@ -620,8 +631,9 @@ static inline void jaxauv_gains_ack_unpack(const uint8_t *p, uint16_t seq, jaxau
     m->command_tau_s[2] = jaxauv_get_f32(p + 97);
     m->command_tau_s[3] = jaxauv_get_f32(p + 101);
     m->command_tau_s[4] = jaxauv_get_f32(p + 105);
-    m->crc = jaxauv_get_u16(p + 109);
-    m->saved = jaxauv_get_u8(p + 111);
+    m->rate_axes = jaxauv_get_u8(p + 109);
+    m->crc = jaxauv_get_u16(p + 110);
+    m->saved = jaxauv_get_u8(p + 112);
 }
 
 /* 1 when every field is in range (finite floats, bools 0/1, declared limits), else 0 */

@@ -26,6 +26,7 @@ typedef struct {
     uint32_t derivative_on_measurement;
     uint32_t command_filter;
     float command_tau[5];
+    uint32_t rate_axes[5];
     uint32_t estimator;
     uint32_t attitude_filter;
     float attitude_gain;
@@ -60,7 +61,7 @@ typedef struct {
     float est0_attitude0[3];
     uint32_t est0_tick;
 } golden_header_t;
-_Static_assert(sizeof(golden_header_t) == 211 * 4, "golden_header_t layout");
+_Static_assert(sizeof(golden_header_t) == 216 * 4, "golden_header_t layout");
 
 typedef struct {
     float raw_attitude[3];
@@ -76,17 +77,19 @@ typedef struct {
     float est_kalman_cov[8];
     float est_attitude[3];
     float est_hampel_last[3];
+    float est_rate[5];
     float ctl_setpoint[5];
     float ctl_measurement[5];
+    float ctl_rate[5];
     float ctl_flows[7];
     float ctl_integrator[5];
     float ctl_filter[5];
     float ctl_command[5];
     int32_t ctl_faults;
 } golden_record_t;
-_Static_assert(sizeof(golden_record_t) == 75 * 4, "golden_record_t layout");
+_Static_assert(sizeof(golden_record_t) == 85 * 4, "golden_record_t layout");
 
 #define GOLDEN_MAGIC 0x5647584Au
-#define GOLDEN_VERSION 2u /* 2: the command low-pass in the header */
+#define GOLDEN_VERSION 3u /* 2: the command low-pass in the header; 3: the derivative from the rate */
 
 #endif

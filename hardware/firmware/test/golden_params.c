@@ -13,6 +13,7 @@ void golden_params(const golden_header_t *h, ctl_params_t *cp, est_params_t *ep)
         cp->pid.output_limit[i] = h->output_limit[i];
         cp->command_tau[i] = h->command_tau[i];
         cp->pid.angular[i] = i == 4;
+        cp->pid.rate[i] = (uint8_t)h->rate_axes[i];
     }
     cp->pid.period = h->period;
     cp->pid.form = (uint8_t)h->form;
@@ -44,6 +45,7 @@ void golden_params(const golden_header_t *h, ctl_params_t *cp, est_params_t *ep)
     memcpy(ep->kalman_r, h->kalman_r, sizeof ep->kalman_r);
     ep->kalman_period = h->kalman_period;
     ep->sonar_every = h->sonar_every;
+    ep->euler_rates = (uint8_t)(h->rate_axes[3] || h->rate_axes[4]);
 }
 
 void golden_inputs(const golden_record_t *r, est_in_t *ein, ctl_in_t *cin)
@@ -56,4 +58,5 @@ void golden_inputs(const golden_record_t *r, est_in_t *ein, ctl_in_t *cin)
     ein->surge = r->raw_surge;
     memcpy(cin->setpoint, r->ctl_setpoint, sizeof cin->setpoint);
     memcpy(cin->measurement, r->ctl_measurement, sizeof cin->measurement);
+    memcpy(cin->rate, r->ctl_rate, sizeof cin->rate);
 }

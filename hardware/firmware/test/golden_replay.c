@@ -122,6 +122,10 @@ int golden_main(void)
         eb |= cmp(&es.kalman_cov[0][0][0], r.est_kalman_cov, 8, &est.max_ulp);
         eb |= cmp(es.attitude, r.est_attitude, 3, &est.max_ulp);
         eb |= cmp(es.hampel_last, r.est_hampel_last, 3, &est.max_ulp);
+        /* the rates the C forms: the Kalman velocity (sway, heave), the Euler rates when a controller axis
+         * reads them (else NaN, not compared: JAX forms them always) */
+        for (int i = 1; i < 5; i++)
+            if (i < 3 ? ep.estimator == 0 : ep.euler_rates) eb |= cmp(&eout.rate[i], &r.est_rate[i], 1, &est.max_ulp);
 
         max_abs_now = &max_abs_ctl;
         ctl_out_t cout;

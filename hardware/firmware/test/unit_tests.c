@@ -80,12 +80,12 @@ static void test_gains_store(void)
     gs_init(&p, &t, block);
     CHECK(!t.saved && t.gains.P[2] == 1.0f);
     jaxauv_gains_set_t g = p.defaults;
-    CHECK(gs_valid(&g));
+    CHECK(gs_valid(&p, &g));
     g.N[4] = 25.0f; /* N Ts = 2.5: unstable derivative filter */
-    CHECK(!gs_valid(&g));
+    CHECK(!gs_valid(&p, &g));
     g = p.defaults;
     g.period_s = 0.0f;
-    CHECK(!gs_valid(&g));
+    CHECK(!gs_valid(&p, &g));
     ctl_params_t c;
     memset(&c, 0, sizeof c);
     gs_apply(&p.defaults, &c);
@@ -95,15 +95,15 @@ static void test_gains_store(void)
     /* the command low-pass: time constants without the option bit are refused (one "no filter" encoding) */
     g = p.defaults;
     g.command_tau_s[1] = 0.2f;
-    CHECK(!gs_valid(&g));
+    CHECK(!gs_valid(&p, &g));
     g.options |= JAXAUV_OPTION_COMMAND_FILTER;
-    CHECK(gs_valid(&g));
+    CHECK(gs_valid(&p, &g));
     g.command_tau_s[3] = 61.0f; /* beyond the link's 60 s */
-    CHECK(!gs_valid(&g));
+    CHECK(!gs_valid(&p, &g));
     g.command_tau_s[3] = -1.0f;
-    CHECK(!gs_valid(&g));
+    CHECK(!gs_valid(&p, &g));
     g.command_tau_s[3] = 0.0f; /* 0: pass-through, valid */
-    CHECK(gs_valid(&g));
+    CHECK(gs_valid(&p, &g));
     memset(&c, 0, sizeof c);
     gs_apply(&g, &c);
     CHECK(c.command_filter == 1 && c.command_tau[1] == 0.2f && c.command_tau[0] == 0.0f);
@@ -116,8 +116,36 @@ static void test_gains_store(void)
     gs_init(&p, &t, block);
     CHECK(t.saved && t.crc == s.crc && t.gains.command_tau_s[1] == 0.2f
           && (t.gains.options & JAXAUV_OPTION_COMMAND_FILTER));
-    /* a block of the previous layout (version 1, no time constants) is refused, not migrated: the defaults */
-    jaxauv_put_u16(block + 4, 1u);
+    /* the rate axes: allowed ones with derivative on measurement, into pid.rate and back, through the block */
+    p.rate_axes_allowed = JAXAUV_RATE_AXIS_PITCH | JAXAUV_RATE_AXIS_YAW; /* as with the raw estimator */
+    g = p.defaults;
+    g.rate_axes = JAXAUV_RATE_AXIS_YAW;
+    CHECK(gs_valid(&p, &g));
+    g.rate_axes = JAXAUV_RATE_AXIS_SWAY; /* no Kalman velocity */
+    CHECK(!gs_valid(&p, &g));
+    p.rate_axes_allowed = JAXAUV_RATE_AXIS_SWAY | JAXAUV_RATE_AXIS_HEAVE | JAXAUV_RATE_AXIS_PITCH | JAXAUV_RATE_AXIS_YAW;
+    g.rate_axes = 1u; /* surge has no measured rate: never allowed */
+    CHECK(!gs_valid(&p, &g));
+    g.rate_axes = JAXAUV_RATE_AXIS_SWAY | JAXAUV_RATE_AXIS_YAW;
+    CHECK(gs_valid(&p, &g));
+    g.options &= (uint8_t)~JAXAUV_OPTION_DERIVATIVE_ON_MEASUREMENT; /* a rate is the measurement's derivative */
+    CHECK(!gs_valid(&p, &g));
+    g.options |= JAXAUV_OPTION_DERIVATIVE_ON_MEASUREMENT;
+    memset(&c, 0, sizeof c);
+    gs_apply(&g, &c);
+    CHECK(!c.pid.rate[0] && c.pid.rate[1] && !c.pid.rate[2] && !c.pid.rate[3] && c.pid.rate[4]);
+    gs_from_params(&c, &back);
+    CHECK(back.rate_axes == g.rate_axes && gs_crc(&back) == gs_crc(&g));
+    s.gains = g;
+    s.crc = gs_crc(&g);
+    gs_encode(&s, block);
+    gs_init(&p, &t, block);
+    CHECK(t.saved && t.gains.rate_axes == g.rate_axes);
+    p.rate_axes_allowed = JAXAUV_RATE_AXIS_PITCH | JAXAUV_RATE_AXIS_YAW; /* a raw-estimator build: the defaults */
+    gs_init(&p, &t, block);
+    CHECK(!t.saved && t.gains.rate_axes == 0);
+    /* a block of the previous layout (version 2, no rate axes) is refused, not migrated: the defaults */
+    jaxauv_put_u16(block + 4, 2u);
     jaxauv_put_u16(block + GS_BLOCK_SIZE - 2u, jaxauv_crc16(0xFFFFu, block, GS_BLOCK_SIZE - 2u));
     gs_init(&p, &t, block);
     CHECK(!t.saved && t.crc == gs_crc(&p.defaults));
@@ -143,7 +171,7 @@ static void test_command_filter(void)
     q.command_filter = 0;
     controller_init(&q, &raw, NULL);
     p.pid.P[4] = q.pid.P[4] = 4.0f; /* yaw saturates: u = +-1, the a limit shortcut */
-    ctl_in_t in = {{0.5f, -0.25f, 0.125f, 0.0f, 0.75f}, {0}};
+    ctl_in_t in = {{0.5f, -0.25f, 0.125f, 0.0f, 0.75f}, {0}, {0}};
     ctl_out_t out;
     float c[FW_AXES] = {0};
     int exact = 1, unchanged = 0, saturated = 0, lagged = 0;
