@@ -62,11 +62,16 @@ def _toggle_command_filter(src: str) -> str:
     return src.replace('logic = "hard"', f'logic = "hard"\ncommand_filter_s = {list(ALT_COMMAND_TAU)}')
 
 
+#: the rate-on runs: every axis with a measured rate, and a mix with heave left on the differenced estimate
+RATE_RUNS = {"rate": "true", "rate3": '["sway", "pitch", "yaw"]'}
+
+
 @pytest.fixture(scope="session")
 def goldens(tmp_path_factory):
-    """Two export-c runs side by side (the two cores): the default scenario and gains, and the same
+    """Four export-c runs, two at a time (the two cores): the default scenario and gains, and the same
     scenario with every other controller and estimator option (the command low-pass switched too:
-    on where the default has none, off where it has one); 2000 ticks each.  The recommended
+    on where the default has none, off where it has one); and the default with the derivative from
+    the measured rate (RATE_RUNS); 2000 ticks each.  The recommended
     gains are tuned for the default options: with the others the vehicle drifts to the wall after
     about 45 s, which leaves the rest of that run to the lost-fix paths."""
     out = tmp_path_factory.mktemp("golden")
@@ -76,17 +81,23 @@ def goldens(tmp_path_factory):
         src = src.replace(a, b)
     src = _toggle_command_filter(src)
     (out / "alt.toml").write_text(src)
+    base = (resources.files("jaxauv") / "data" / "table4_set1.toml").read_text()
+    for k, axes in RATE_RUNS.items():
+        (out / f"{k}.toml").write_text(base.replace('logic = "hard"', f'logic = "hard"\nderivative_from_rate = {axes}'))
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["PYTHONPATH"] = str(ROOT)
     jobs = {"default": [], "alt": ["--scenario", str(out / "alt.toml")]}
+    jobs.update({k: ["--scenario", str(out / f"{k}.toml")] for k in RATE_RUNS})
     # the alt run without the flags: export-c must set them itself (in a fresh interpreter)
-    envs = {"default": dict(env, **EXACT), "alt": env}
-    procs = {k: subprocess.Popen([sys.executable, "-m", "jaxauv.cli", "export-c", *extra, "--out", str(out / k)],
-                                 cwd=ROOT, env=envs[k], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for k, extra in jobs.items()}
-    for k, p in procs.items():
-        _, err = p.communicate(timeout=600)
-        assert p.returncode == 0, err
+    envs = {k: env if k == "alt" else dict(env, **EXACT) for k in jobs}
+    names = list(jobs)
+    for pair in (names[:2], names[2:]):
+        procs = {k: subprocess.Popen([sys.executable, "-m", "jaxauv.cli", "export-c", *jobs[k], "--out", str(out / k)],
+                                     cwd=ROOT, env=envs[k], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                 for k in pair}
+        for k, p in procs.items():
+            _, err = p.communicate(timeout=600)
+            assert p.returncode == 0, err
     for k in jobs:
         assert json.loads((out / k / "golden.json").read_text())["xla_flags"].split() == EXACT["XLA_FLAGS"].split()
     return {k: out / k for k in jobs}
@@ -150,8 +161,10 @@ def test_export_c_refuses_what_the_firmware_lacks(tmp_path, monkeypatch, capsys)
     assert "smooth.toml" in err and "logic" in err and len(err.strip().splitlines()) == 1
     assert main(["export-c", "--ticks", "10", "--out", str(tmp_path / "o")]) == 2
     assert "--ticks" in capsys.readouterr().err
+    # what still cannot run: a sway rate without the Kalman velocity (the raw fix has no rate)
     rated = tmp_path / "rated.toml"
-    rated.write_text(src.replace('logic = "hard"', 'logic = "hard"\nderivative_from_rate = true'))
+    rated.write_text(src.replace('logic = "hard"', 'logic = "hard"\nderivative_from_rate = ["sway"]')
+                     .replace('estimator = "kalman"', 'estimator = "raw"'))
     assert main(["export-c", "--scenario", str(rated), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "rated.toml" in err and "derivative_from_rate" in err and len(err.strip().splitlines()) == 1
@@ -215,7 +228,8 @@ def test_goldens_cover_the_command_filter_both_ways(goldens):
 
     hd = _dtype(HEADER)
     runs = {}
-    for k, d in goldens.items():
+    for k in ("default", "alt"):  # the rate runs have the default's (no) low-pass
+        d = goldens[k]
         blob = (d / "golden.bin").read_bytes()
         h = np.frombuffer(blob[:hd.itemsize], hd)[0]
         tau = json.loads((d / "golden.json").read_text())["command_tau_s"]
@@ -234,7 +248,7 @@ def test_goldens_cover_the_command_filter_both_ways(goldens):
     assert np.all(steps(cmd) <= bound * (1 + 1e-6)) and np.all(steps(raw) > 1.1 * bound), (steps(cmd), steps(raw))
 
 
-@pytest.mark.parametrize("which", ["default", "alt"])
+@pytest.mark.parametrize("which", ["default", "alt", *RATE_RUNS])
 def test_host_golden_bit_exact(goldens, build_dir, which):
     need("make", "cc")
     r = make(f"BUILD={build_dir}", "test-golden", f"GOLDEN={goldens[which]}")
@@ -263,6 +277,83 @@ def test_host_golden_sees_a_one_ulp_change(golden, build_dir, tmp_path):
     assert r.returncode != 0 and _golden_result(r.stdout) == (2000, 1, 1)
 
 
+def _golden(d):
+    from jaxauv.hil.export_c import HEADER, RECORD, _dtype
+
+    blob = (d / "golden.bin").read_bytes()
+    hd = _dtype(HEADER)
+    return np.frombuffer(blob[:hd.itemsize], hd)[0], np.frombuffer(blob[hd.itemsize:], _dtype(RECORD))
+
+
+def test_rate_goldens_reach_the_rate_paths(goldens):
+    """The rate runs carry their axes, feed the controller the estimator's rates (with NaN and inf injected,
+    which hold the axis and count a fault), and their recorded filter states are the filtered rates: a
+    float32 numpy recursion of x_f[k+1] = x_f[k] + (N Ts) (-rate - x_f[k]) reproduces them to the bit."""
+    want = {"rate": [0, 1, 1, 1, 1], "rate3": [0, 1, 0, 1, 1], "default": [0] * 5}
+    for k, mask in want.items():
+        h, rec = _golden(goldens[k])
+        assert list(h["rate_axes"]) == mask
+        s = json.loads((goldens[k] / "golden.json").read_text())
+        assert s["faults"] == s["nonfinite_controller_inputs"]
+        if k == "default":
+            continue
+        axes = np.flatnonzero(mask)
+        assert s["nonfinite_rate_ticks"] >= 20 and s["faults"] > 10 + s["nonfinite_rate_ticks"] // 2
+        # the controller's rates are the estimator's where nothing was injected
+        rate, est = rec["ctl_rate"][:, axes], rec["est_rate"][:, axes]
+        clean = np.isfinite(rate)
+        assert np.array_equal(rate[clean], est[clean]) and np.all(np.isfinite(est))
+        nts = np.float32(h["N"][axes] * h["period"][0])
+        prev = np.float32(h["ctl0_filter"][axes])
+        assert np.all(prev == 0)  # a filtered rate starts at rest
+        err = rec["ctl_setpoint"][:, axes] - rec["ctl_measurement"][:, axes]
+        ok = clean & np.isfinite(err)
+        held = 0
+        for t in range(len(rec)):
+            d_in = np.where(ok[t], -rate[t], np.float32(0)).astype(np.float32)
+            x = np.where(ok[t], prev + nts * (d_in - prev), prev).astype(np.float32)  # held: kept
+            assert np.array_equal(x, rec["ctl_filter"][t, axes]), (k, t)
+            held += int((~ok[t]).sum())
+            prev = rec["ctl_filter"][t, axes]
+        assert held >= s["nonfinite_rate_ticks"]
+        # the pitch and yaw rates are the gyro's Euler rates at the estimated attitude (to float32 rounding:
+        # numpy's trigonometry, not the project's sincos)
+        phi, theta = rec["est_attitude"][:, 0].astype(np.float64), rec["est_attitude"][:, 1].astype(np.float64)
+        q, r = rec["raw_rates"][:, 1].astype(np.float64), rec["raw_rates"][:, 2].astype(np.float64)
+        assert np.allclose(rec["est_rate"][:, 3], q * np.cos(phi) - r * np.sin(phi), rtol=0, atol=1e-6)
+        assert np.allclose(rec["est_rate"][:, 4], (q * np.sin(phi) + r * np.cos(phi)) / np.cos(theta), rtol=0, atol=1e-6)
+        assert np.ptp(rec["est_rate"][:, 4]) > 0.05  # the vehicle turned: real rates, not zeros
+
+
+def test_host_golden_needs_the_rate_path(goldens, build_dir, tmp_path):
+    """The rate replay is not blind: the rate run replayed with pitch's flag cleared (the C then takes pitch's
+    derivative from the differenced estimate) mismatches, and one estimator yaw rate moved by one ULP is one
+    mismatch of 1 ULP."""
+    need("make", "cc")
+    from jaxauv.hil.export_c import HEADER, RECORD, _dtype
+
+    hd, rd = _dtype(HEADER), _dtype(RECORD)
+    blob = (goldens["rate"] / "golden.bin").read_bytes()
+    off = hd.fields["rate_axes"][1] + 4 * 3
+    assert np.frombuffer(blob[off:off + 4], "<u4")[0] == 1
+    bad = tmp_path / "flag"
+    bad.mkdir()
+    (bad / "golden.bin").write_bytes(blob[:off] + b"\0\0\0\0" + blob[off + 4:])
+    r = make(f"BUILD={build_dir}", "test-golden", f"GOLDEN={bad}")
+    ticks, mismatches, _ = _golden_result(r.stdout)
+    assert r.returncode != 0 and mismatches > 1000, r.stdout
+    k = 1000
+    off = hd.itemsize + k * rd.itemsize + rd.fields["est_rate"][1] + 4 * 4
+    v = np.frombuffer(blob[off:off + 4], "<f4")[0]
+    assert v == _golden(goldens["rate"])[1]["est_rate"][k, 4] and np.isfinite(v)
+    one = tmp_path / "ulp"
+    one.mkdir()
+    (one / "golden.bin").write_bytes(blob[:off] + np.nextafter(v, np.float32(np.inf)).astype("<f4").tobytes()
+                                     + blob[off + 4:])
+    r = make(f"BUILD={build_dir}", "test-golden", f"GOLDEN={one}")
+    assert r.returncode != 0 and _golden_result(r.stdout) == (2000, 1, 1), r.stdout
+
+
 # ------------------------------------------------------------------------------ Cortex-M3
 
 def test_m3_image_fits(build_dir):
@@ -276,7 +367,7 @@ def test_m3_image_fits(build_dir):
     assert text > 4000  # the core is in it, not stubbed out
 
 
-@pytest.mark.parametrize("which", ["default", "alt"])
+@pytest.mark.parametrize("which", ["default", "alt", *RATE_RUNS])
 def test_m3_golden_under_qemu(goldens, build_dir, which):
     """The golden vectors on the M3 build with the step's code in SRAM (M3_RAMFUNC=1: .ramfunc copied at
     reset and reached through the linker's long-branch veneers), the layout the Due build always has."""
@@ -292,12 +383,15 @@ def test_m3_golden_under_qemu(goldens, build_dir, which):
     assert _golden_result(r.stdout) == (2000, 0, 0), r.stdout + r.stderr
 
 
-def test_m3_instructions_per_step(golden, build_dir):
+@pytest.mark.parametrize("which", ["default", "rate"])
+def test_m3_instructions_per_step(goldens, build_dir, which):
     """Instructions per estimator + controller step on the M3 (QEMU -icount, deterministic): the stages
     partition the step, fw_sqrtf beats newlib's, and regression bounds just above the measured figures
-    (16.2k mean, 18.1k worst at -O3; 16.78k and 18.84k with a command low-pass of 0.3 s): the mean
-    within the issue's 16.8k (200 us at 84 MHz, one instruction a cycle), the worst step not."""
+    (16.2k mean, 18.1k worst at -O3; 16.78k and 18.84k with a command low-pass of 0.3 s; 16.6k and 18.4k
+    with the derivative from the rate on all four axes): the mean within the target's 16.8k (200 us at
+    84 MHz, one instruction a cycle), the worst step not."""
     need("make", "arm-none-eabi-gcc", "qemu-system-arm")
+    golden = goldens[which]
     r = make(f"BUILD={build_dir}", "m3-bench", f"GOLDEN={golden}")
     m = re.search(r"estimator (\d+)/(\d+), controller (\d+)/(\d+), both (\d+)/(\d+)", r.stdout)
     assert m, r.stdout + r.stderr
@@ -318,10 +412,30 @@ def test_m3_instructions_per_step(golden, build_dir):
     # a regression bound (measured 18.12k; with a command low-pass 18.6-18.84k: its three float
     # operations per axis on the worst step's unsaturated axes)
     filtered = json.loads((golden / "golden.json").read_text())["command_tau_s"] is not None
-    assert worst <= (19000 if filtered else 18300)
+    # the rate run: the estimator's Euler rates (4 products, 2 sums, a division: ~400) less the yaw wrap
+    # the rate axis skips (~330 per step)
+    assert worst <= (19000 if filtered else 18600 if which == "rate" else 18300)
     # the worst step's own stages, from the same SysTick counts, partition it exactly
     w = re.search(r"bench: worst step, tick (\d+):((?: \d+){10})", r.stdout)
     assert w and sum(int(x) for x in w.group(2).split()) == worst
+    if which == "rate":
+        # the option's cost on the same inputs: the same vectors with every rate flag cleared
+        from jaxauv.hil.export_c import HEADER, _dtype
+
+        blob = bytearray((golden / "golden.bin").read_bytes())
+        off = _dtype(HEADER).fields["rate_axes"][1]
+        blob[off:off + 20] = bytes(20)
+        off_dir = build_dir / "rate-off"
+        off_dir.mkdir(exist_ok=True)
+        (off_dir / "golden.bin").write_bytes(bytes(blob))
+        r0 = make(f"BUILD={build_dir}", "m3-bench", f"GOLDEN={off_dir}")
+        m0 = re.search(r"estimator (\d+)/(\d+), controller (\d+)/(\d+), both (\d+)/(\d+)", r0.stdout)
+        est0, _, ctl0, _, both0, worst0 = (int(x) for x in m0.groups())
+        print(f"rate off on the same inputs: estimator {est0}, controller {ctl0}, both {both0}/{worst0}; "
+              f"on: {est}, {ctl}, {both}/{worst}")
+        # the estimator's Euler rates: 4 products, 2 sums and a division (~400); the controller's rate
+        # axes skip the yaw wrap and form D x_f[k+1] instead of (D N) diff: no dearer
+        assert 300 <= est - est0 <= 500 and ctl <= ctl0 and both - both0 <= 500
 
 
 def test_m3_link_and_gains_under_qemu(tmp_path, build_dir):

@@ -51,9 +51,10 @@ def validate(gains, scenario, path: str, scenario_path: str = "scenario") -> Non
     if scenario.logic != "hard":
         raise ConfigError(f"{scenario_path}: [controller] logic: the firmware runs the hard switching logic only, "
                           f"got {scenario.logic!r}")
-    if any(scenario.derivative_from_rate):
-        raise ConfigError(f"{scenario_path}: [controller] derivative_from_rate: the firmware differences the "
-                          "estimate; it has no derivative from the measured rate")
+    rate = scenario.derivative_from_rate
+    if (rate[1] or rate[2]) and (scenario.sensors is None or scenario.sensors.estimator != "kalman"):
+        raise ConfigError(f"{scenario_path}: [controller] derivative_from_rate: the firmware's sway and heave "
+                          "rates are the Kalman velocity; they need [sensors] estimator = \"kalman\"")
     if scenario.command_filter is not None:
         taus = np.broadcast_to(np.asarray(scenario.command_filter, np.float64), (5,))
         for axis, tau in zip(AXES, taus):

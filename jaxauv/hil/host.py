@@ -265,8 +265,8 @@ class HostLoop:
             duty, flows, meas, reading = aux["duty"], aux["flows"], aux["meas"], None
         else:
             reading = w.reading_from_message(s)
-            est_state, (meas, _) = w.estimate(est_state, reading)
-            ctrl_state, flows = w.control(ctrl_state, w.setpoint(tick), meas)
+            est_state, (meas, info) = w.estimate(est_state, reading)
+            ctrl_state, flows = w.control(ctrl_state, w.setpoint(tick), meas, rate=info.rate)
             flows = np.asarray(flows, np.float64)
             duty = w.duty_from_flows(flows)
             self.used_seq = s.seq
@@ -410,8 +410,8 @@ class HostLoop:
                 if hand_sp is not None:
                     sp[3], sp[4] = hand_sp
                 eta_now, nu_now, pump_now = (np.asarray(plant.eta), np.asarray(plant.nu), np.asarray(plant.flows))
-                sim_sens, (meas, _) = w.estimate(*w.measure(sim_sens, plant, tick))
-                ctrl_state, flows = w.control(ctrl_state, sp, meas)
+                sim_sens, (meas, info) = w.estimate(*w.measure(sim_sens, plant, tick))
+                ctrl_state, flows = w.control(ctrl_state, sp, meas, rate=info.rate)
                 flows = np.asarray(flows, np.float64)
                 duty = w.duty_from_flows(flows)
                 plant = w.plant_period(plant, np.asarray(flows, np.float32))

@@ -49,8 +49,8 @@ def _estimate(sensors, state, reading, pipe):
 
 
 @eqx.filter_jit
-def _control(params, state, setpoint, measurement):
-    return controller_step(params, state, setpoint, measurement)
+def _control(params, state, setpoint, measurement, rate):
+    return controller_step(params, state, setpoint, measurement, rate if params.uses_rate else None)
 
 
 @eqx.filter_jit
@@ -69,9 +69,10 @@ class World:
         if scenario.sensors is None:
             raise ConfigError(f"{where}: [sensors] enabled: the hardware path needs the sensor chain "
                               "(the Due sends readings, not the true state); set enabled = true")
-        if any(scenario.derivative_from_rate):  # the host loop and the Due pass the controller no rates
-            raise ConfigError(f"{where}: [controller] derivative_from_rate: the hardware path differences "
-                              f"the estimate (no measured rate reaches the controller); leave it false")
+        rate = scenario.derivative_from_rate
+        if (rate[1] or rate[2]) and scenario.sensors.estimator != "kalman":  # as the firmware (rate_axes)
+            raise ConfigError(f"{where}: [controller] derivative_from_rate: sway and heave rates are the Kalman "
+                              f"velocity; [sensors] estimator is {scenario.sensors.estimator!r}")
         self.vehicle, self.gains, self.scenario, self.seed = vehicle, gains, scenario, seed
         self.sensors = scenario.sensors
         self.dtype = vehicle.mass.dtype
@@ -113,9 +114,19 @@ class World:
     def estimate(self, state, reading):
         return _estimate(self.sensors, state, reading, self.pipe)
 
-    def control(self, state, setpoint, measurement, controller=None):
-        return _control(self.controller if controller is None else controller, state,
-                        jnp.asarray(setpoint, self.dtype), measurement)
+    def control(self, state, setpoint, measurement, controller=None, rate=None):
+        """``controller_step``; ``rate`` (the estimator's ``SensorInfo.rate``) is read on the controller's
+        derivative_from_rate axes and may be None when it has none."""
+        params = self.controller if controller is None else controller
+        if rate is None:
+            if params.uses_rate:
+                raise ValueError("World.control: the controller takes derivatives from rates; pass rate")
+            rate = jnp.full((5,), jnp.nan, self.dtype)
+        return _control(params, state, jnp.asarray(setpoint, self.dtype), measurement, jnp.asarray(rate, self.dtype))
+
+    def controller_state_for(self, controller):
+        """A controller's state at the scenario's start (a rate axis's filtered rate at 0)."""
+        return controller_init(controller, perfect_measurement(self.plant0))
 
     def plant_period(self, plant, flows):
         return _plant(self.consts, self.wall, plant, jnp.asarray(flows, self.dtype), self.current, self.dt,
@@ -124,8 +135,8 @@ class World:
     def warm_up(self):
         """Compile every stage once (before a port is opened, so the first period is not late)."""
         state, reading = self.measure(self.sensor_state0, self.plant0, 0)
-        est, (meas, _) = self.estimate(self.sensor_state0, reading)
-        _, flows = self.control(self.controller_state0, self.setpoint(0), meas)
+        est, (meas, info) = self.estimate(self.sensor_state0, reading)
+        _, flows = self.control(self.controller_state0, self.setpoint(0), meas, rate=info.rate)
         jax.block_until_ready(self.plant_period(self.plant0, flows))
 
     # ------------------------------------------------------------ pumps: flow <-> duty
@@ -177,8 +188,10 @@ class World:
         # can turn a -0 command into +0, so "no filter" is not the same arithmetic as tau = 0
         tau = (jnp.asarray(msg.command_tau_s, self.dtype) if msg.options & M.GAIN_OPTIONS["command_filter"]
                else None)
+        rate = tuple(bool(msg.rate_axes & (1 << i)) for i in range(5))  # RATE_AXES: 1 << the axis's index
         return dataclasses.replace(self.controller, gains=g,
-                                   output_limit=jnp.full((5,), msg.output_limit, self.dtype), command_tau=tau)
+                                   output_limit=jnp.full((5,), msg.output_limit, self.dtype), command_tau=tau,
+                                   derivative_from_rate=rate)
 
 
 def options_bits(scenario) -> int:
@@ -193,6 +206,11 @@ def options_bits(scenario) -> int:
     return bits
 
 
+def rate_bits(scenario) -> int:
+    """GAINS_SET.rate_axes of a scenario's ``[controller] derivative_from_rate``."""
+    return sum(1 << i for i, on in enumerate(scenario.derivative_from_rate) if on)
+
+
 def gains_message(gains, scenario, *, seq: int = 0) -> P.GainsSet:
     """GAINS_SET for gains and a scenario's controller options (with its command low-pass, if any)."""
     f = lambda x: tuple(float(v) for v in np.asarray(x, np.float64))  # noqa: E731
@@ -200,4 +218,4 @@ def gains_message(gains, scenario, *, seq: int = 0) -> P.GainsSet:
     tau = np.zeros(5) if scenario.command_filter is None else np.broadcast_to(scenario.command_filter, (5,))
     return P.GainsSet(seq=seq, P=f(gains.P), I=f(gains.I), D=f(gains.D), N=f(gains.N),
                       period_s=float(np.asarray(scenario.control_period)), output_limit=float(limit[0]),
-                      options=options_bits(scenario), command_tau_s=f(tau))
+                      options=options_bits(scenario), command_tau_s=f(tau), rate_axes=rate_bits(scenario))

@@ -220,7 +220,7 @@ def run_pil(vehicle, gains, scenario, seed, workdir, *, failsafe=False, progress
     def _sense(params, sensors, pipe, sens, plant, noise_k, ctrl, sp):
         sens, raw = sensors_measure(sensors, sens, (plant, pipe), noise=noise_k)
         sens, (meas, info) = sensors_estimate(sensors, sens, raw, pipe)
-        ctrl, flows = controller_step(params, ctrl, sp, meas)
+        ctrl, flows = controller_step(params, ctrl, sp, meas, info.rate if params.uses_rate else None)
         clearance = wall_clearance(pipe, vehicle.radius, plant.eta, vehicle.length)
         return sens, raw, ctrl, meas, flows, info.fix_valid, clearance
 

@@ -144,7 +144,15 @@ class Firmware:
                 and all(x >= 0 for x in msg.P + msg.I + msg.D) and 0 < msg.output_limit <= 1
                 and (msg.options & ~supported) == 0
                 # one encoding of "no filter": the time constants are zero without the option bit
-                and (msg.options & M.GAIN_OPTIONS["command_filter"] or not any(msg.command_tau_s)))
+                and (msg.options & M.GAIN_OPTIONS["command_filter"] or not any(msg.command_tau_s))
+                # as the firmware: rates the estimator has (sway and heave: the Kalman velocity), with
+                # derivative on measurement
+                and (msg.rate_axes & ~self._rate_axes_allowed()) == 0
+                and (not msg.rate_axes or msg.options & M.GAIN_OPTIONS["derivative_on_measurement"]))
+
+    def _rate_axes_allowed(self) -> int:
+        r = M.RATE_AXES
+        return r["pitch"] | r["yaw"] | (r["sway"] | r["heave"] if self.world.sensors.estimator == "kalman" else 0)
 
     def handle(self, msg, now: float, decoder: P.Decoder):
         """(replies, events, stepped): stepped is True when a fresh stream frame arrived."""
@@ -261,14 +269,14 @@ class VirtualDue:
         """The firmware's own estimator on this tick's reading (once), then its controller when the pumps run."""
         fw, w = self.firmware, self.world
         if self.estimated is None:
-            self.est, (meas, _) = w.estimate(self.est, self.reading)
-            self.meas = meas
+            self.est, (meas, info) = w.estimate(self.est, self.reading)
+            self.meas, self.rate = meas, info.rate
             m = np.asarray(meas, np.float32)
             self.estimated = tuple(float(x) for x in m) if np.all(np.isfinite(m)) else (0.0,) * M.N_AXES
         if fw.pumps_on and fw.setpoint is not None:
             if fw.ctrl_state is None:
-                fw.ctrl_state = w.controller_state0
-            fw.ctrl_state, flows = w.control(fw.ctrl_state, fw.setpoint, self.meas, fw.controller)
+                fw.ctrl_state = w.controller_state_for(fw.controller)
+            fw.ctrl_state, flows = w.control(fw.ctrl_state, fw.setpoint, self.meas, fw.controller, self.rate)
             fw.duty = w.duty_from_flows(flows)
 
     def _advance(self):
