@@ -180,9 +180,12 @@ def test_port_auto_finds_the_due_native_port(monkeypatch):
         find_due()
 
 
-def test_derivative_from_rate_is_refused_by_every_hardware_path(tmp_path, capsys):
-    """The firmware has no derivative from the measured rate and the tethered host loop passes none: deploy's
-    validation, the HIL world (tethered and the emulated Due) and the hil command refuse the option, naming it."""
+def test_derivative_from_rate_on_the_hardware_paths(tmp_path, capsys):
+    """The firmware and the host loop take the derivative from the measured rate: deploy's validation and the
+    HIL world accept it and GAINS_SET carries the axes (RATE_AXES bits); what still cannot run, a sway or
+    heave rate without the Kalman velocity, is refused by each with one line naming file and key."""
+    import dataclasses
+
     from jaxauv.hil.models import World
 
     with open(os.path.join(os.path.dirname(io.__file__), "data", "table4_set1.toml")) as fh:
@@ -191,13 +194,26 @@ def test_derivative_from_rate_is_refused_by_every_hardware_path(tmp_path, capsys
     f.write_text(text.replace('logic = "hard"', 'logic = "hard"\nderivative_from_rate = ["pitch", "yaw"]'))
     vehicle, scen, seed = io.load_scenario_with_seed(f)
     assert scen.derivative_from_rate == (False, False, False, True, True)
-    with pytest.raises(io.ConfigError, match=r"rated.toml: \[controller\] derivative_from_rate: the firmware"):
-        validate(io.recommended_gains(), scen, "g.json", str(f))
-    with pytest.raises(io.ConfigError, match=r"rated.toml: \[controller\] derivative_from_rate: the hardware"):
-        World(vehicle, io.recommended_gains(), scen, seed, where=str(f))
+    validate(io.recommended_gains(), scen, "g.json", str(f))
+    msg = gains_message(io.recommended_gains(), scen)
+    assert msg.rate_axes == M.RATE_AXES["pitch"] | M.RATE_AXES["yaw"] == 24
+    (back,) = P.Decoder().feed(P.encode(msg))  # the field travels (protocol 3)
+    assert back == msg and back.rate_axes == 24
+    w = World(vehicle, io.recommended_gains(), scen, seed, where=str(f))
+    assert w.controller_from_message(msg).derivative_from_rate == scen.derivative_from_rate
+    # without the Kalman estimator there is no sway rate
+    raw = dataclasses.replace(scen, derivative_from_rate=(False, True, False, False, False),
+                              sensors=dataclasses.replace(scen.sensors, estimator="raw"))
+    with pytest.raises(io.ConfigError, match=r"rated.toml: \[controller\] derivative_from_rate: .*Kalman"):
+        validate(io.recommended_gains(), raw, "g.json", str(f))
+    with pytest.raises(io.ConfigError, match=r"rated.toml: \[controller\] derivative_from_rate: .*Kalman"):
+        World(vehicle, io.recommended_gains(), raw, seed, where=str(f))
+    g = tmp_path / "raw.toml"
+    g.write_text(text.replace('logic = "hard"', 'logic = "hard"\nderivative_from_rate = ["sway"]')
+                 .replace('estimator = "kalman"', 'estimator = "raw"'))
     path = _gains_file(tmp_path, lambda d: None)
-    for argv in (["deploy", path, "--scenario", str(f)], ["hil", "--scenario", str(f), "--out", str(tmp_path / "o")]):
+    for argv in (["deploy", path, "--scenario", str(g)], ["hil", "--scenario", str(g), "--out", str(tmp_path / "o")]):
         assert main(argv + ["--port", str(tmp_path / "nope")]) == 2
         err = capsys.readouterr().err
-        assert len(err.strip().splitlines()) == 1 and f"{f}: [controller] derivative_from_rate" in err, err
+        assert len(err.strip().splitlines()) == 1 and f"{g}: [controller] derivative_from_rate" in err, err
     assert not (tmp_path / "o").exists()

@@ -96,3 +96,43 @@ def test_seed_changes_the_run(reference, tmp_path):
     vehicle, scen, seed = io.load_scenario_with_seed(H.write_scenario(tmp_path))
     other = simulate(vehicle, world.gains, scen, key=jax.random.key(seed + 1))
     assert np.max(np.abs(np.asarray(other.measurement) - np.asarray(traj.measurement))[:, 1:3]) > 1e-4
+
+
+
+@pytest.fixture(scope="module")
+def rate_reference(scenario):
+    """The short scenario with the derivative from the measured rate on all four axes, flown with Table VI's
+    gains (the recommended ones saturate every pump in these 3 s, where the derivative path cannot show),
+    its simulation, and the simulation of the same gains without the option."""
+    from jaxauv.hil.models import World
+
+    with open(scenario) as fh:
+        text = fh.read()
+    path = scenario.replace("short.toml", "short_rate.toml")
+    with open(path, "w") as fh:
+        fh.write(text.replace('logic = "hard"', 'logic = "hard"\nderivative_from_rate = true'))
+    vehicle, scen, seed = io.load_scenario_with_seed(path)
+    world = World(vehicle, io.paper_gains(), scen, seed)
+    world.warm_up()
+    assert world.controller.derivative_from_rate == (False, True, True, True, True)
+    plain = io.load_scenario_with_seed(scenario)[1]
+    return world, (simulate(vehicle, world.gains, scen, key=jax.random.key(seed)),
+                   simulate(vehicle, world.gains, plain, key=jax.random.key(seed)))
+
+
+@pytest.mark.parametrize("mode", ["tethered", "onboard"])
+def test_lockstep_with_rates_equals_simulate(due, rate_reference, mode, tmp_path):
+    """The derivative from the measured rate through the hardware path: tethered, the host's controller takes
+    the estimator's rates; onboard, the emulated firmware (booted without the option) gets the rate axes in
+    GAINS_SET; either way the run is simulate's, and the option moved the vehicle by far more than the
+    tolerance (so the comparison would see it missing)."""
+    world, (traj, plain) = rate_reference
+    loop, eta = _run(due, world, mode, tmp_path, **({"send_gains": True} if mode == "onboard" else {}))
+    ref = np.asarray(traj.eta, np.float64)
+    pos = float(np.max(np.abs(eta[:, :3] - ref[:, :3])))
+    ang = float(np.degrees(np.max(np.abs(eta[:, 3:] - ref[:, 3:]))))
+    off = np.abs(np.asarray(plain.eta, np.float64) - ref)
+    print(f"\nlockstep {mode} with rates vs simulate: {pos:.3g} m, {ang:.3g} deg; the option moved it "
+          f"{off[:, :3].max():.3g} m, {np.degrees(off[:, 3:].max()):.3g} deg")
+    assert pos <= POS_TOL_M and ang <= ANG_TOL_DEG
+    assert off[:, :3].max() > 10 * POS_TOL_M and np.degrees(off[:, 3:].max()) > 10 * ANG_TOL_DEG

@@ -412,3 +412,49 @@ def test_trajectory_log_fsyncs_off_the_loop_thread(tmp_path, monkeypatch):
     log.close()
     assert calls[-1] == threading.current_thread().name  # the last rows reach the disk at close
     assert len((tmp_path / "trajectory.csv").read_text().splitlines()) > 100
+
+
+def test_firmware_rate_axes_without_io(world):
+    """The emulated firmware takes the rate axes from GAINS_SET as the C firmware does: surge's bit and a rate
+    without derivative on measurement are refused; accepted, its controller is the scenario's with
+    derivative_from_rate on those axes, fed the estimator's rates, and a NaN rate holds that axis (a fault)."""
+    import jax.numpy as jnp
+
+    from jaxauv.controller import controller_step
+    from jaxauv.hil.virtual_due import Firmware
+
+    fw, d = Firmware(world), P.Decoder()
+    good = world.gains_message()
+    assert good.rate_axes == 0
+    for bad in (dataclasses.replace(good, rate_axes=1),  # surge: no measured rate
+                dataclasses.replace(good, rate_axes=8, options=good.options & ~M.GAIN_OPTIONS["derivative_on_measurement"])):
+        (nak,), _, _ = fw.handle(bad, 0.0, d)
+        assert isinstance(nak, P.Nak) and nak.reason == M.NAK_REASON["invalid_value"]
+    axes = M.RATE_AXES["sway"] | M.RATE_AXES["yaw"]
+    (ack,), _, _ = fw.handle(dataclasses.replace(good, rate_axes=axes), 0.0, d)
+    assert isinstance(ack, P.GainsAck) and ack.rate_axes == axes
+    assert fw.controller.derivative_from_rate == (False, True, False, False, True)
+    want = dataclasses.replace(world.controller, derivative_from_rate=(False, True, False, False, True))
+    s_fw = world.controller_state_for(fw.controller)
+    assert s_fw.pid.filter[1] == 0 and s_fw.pid.filter[4] == 0  # filtered rates start at rest
+    s_want = s_fw
+    sp = jnp.asarray([0.1, 0.05, -0.05, 0.1, -0.2], world.dtype)
+    meas = jnp.zeros(5, world.dtype)
+    rate = jnp.asarray([jnp.nan, 0.02, 0.0, 0.0, -0.05], world.dtype)
+    for _ in range(3):
+        s_fw, f_fw = world.control(s_fw, sp, meas, fw.controller, rate)
+        s_want, f_want = world.control(s_want, sp, meas, want, rate)  # the same compiled path: bit for bit
+        assert np.array_equal(f_fw, f_want) and np.array_equal(s_fw.pid.filter, s_want.pid.filter)
+    # the filtered rate is the rate's low-pass from rest: x_f = -r (1 - (1 - N Ts)^k), within float32 rounding
+    nts = np.asarray(world.controller.gains.N, np.float64) * world.period
+    for i in (1, 4):
+        want_f = -float(rate[i]) * (1 - (1 - nts[i]) ** 3)
+        assert float(s_fw.pid.filter[i]) == pytest.approx(want_f, rel=1e-5) and want_f != 0
+    eager, _ = controller_step(want, world.controller_state_for(want), sp, meas, rate)
+    assert np.allclose(eager.pid.filter, world.control(world.controller_state_for(want), sp, meas, want, rate)[0].pid.filter,
+                       rtol=1e-6, atol=0)
+    assert s_fw.faults == 0
+    held, _ = world.control(s_fw, sp, meas, fw.controller, rate.at[4].set(jnp.nan))
+    assert held.pid.filter[4] == s_fw.pid.filter[4] and held.faults == 1
+    with pytest.raises(ValueError, match="rate"):
+        world.control(s_fw, sp, meas, fw.controller)
