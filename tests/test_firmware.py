@@ -68,7 +68,7 @@ RATE_RUNS = {"rate": "true", "rate3": '["sway", "pitch", "yaw"]'}
 
 @pytest.fixture(scope="session")
 def goldens(tmp_path_factory):
-    """Four export-c runs, two at a time (the two cores): the default scenario and gains, and the same
+    """Four export-c runs side by side: the default scenario and gains, and the same
     scenario with every other controller and estimator option (the command low-pass switched too:
     on where the default has none, off where it has one); and the default with the derivative from
     the measured rate (RATE_RUNS); 2000 ticks each.  The recommended
@@ -90,14 +90,13 @@ def goldens(tmp_path_factory):
     jobs.update({k: ["--scenario", str(out / f"{k}.toml")] for k in RATE_RUNS})
     # the alt run without the flags: export-c must set them itself (in a fresh interpreter)
     envs = {k: env if k == "alt" else dict(env, **EXACT) for k in jobs}
-    names = list(jobs)
-    for pair in (names[:2], names[2:]):
-        procs = {k: subprocess.Popen([sys.executable, "-m", "jaxauv.cli", "export-c", *jobs[k], "--out", str(out / k)],
-                                     cwd=ROOT, env=envs[k], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-                 for k in pair}
-        for k, p in procs.items():
-            _, err = p.communicate(timeout=600)
-            assert p.returncode == 0, err
+    # all four at once: the two cores stay busy until the last (each run is mostly its compile)
+    procs = {k: subprocess.Popen([sys.executable, "-m", "jaxauv.cli", "export-c", *extra, "--out", str(out / k)],
+                                 cwd=ROOT, env=envs[k], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for k, extra in jobs.items()}
+    for k, p in procs.items():
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err
     for k in jobs:
         assert json.loads((out / k / "golden.json").read_text())["xla_flags"].split() == EXACT["XLA_FLAGS"].split()
     return {k: out / k for k in jobs}
@@ -479,9 +478,22 @@ def test_m3_link_and_gains_under_qemu(tmp_path, build_dir):
         link.send(filt)
         back = link.wait(lambda m: isinstance(m, P.GainsAck))
         assert back.command_tau_s == filt.command_tau_s and back.options & bit and back.crc == P.gains_crc(filt)
+        # the rate axes (protocol 3): surge's bit and a rate without derivative on measurement are refused;
+        # all four with it come back in GAINS_ACK, in the CRC
+        from jaxauv.hil.messages import RATE_AXES
+
+        dom = GAIN_OPTIONS["derivative_on_measurement"]
+        for seq, bad in ((12, dict(fields, rate_axes=1)), (13, dict(fields, rate_axes=8, options=fields["options"] & ~dom))):
+            link.send(P.GainsSet(seq=seq, **bad))
+            nak = link.wait(lambda m: isinstance(m, P.Nak))
+            assert (nak.refused_seq, nak.reason) == (seq, NAK_REASON["invalid_value"])
+        rated = P.GainsSet(seq=14, **dict(fields, rate_axes=sum(RATE_AXES.values())))
+        link.send(rated)
+        back = link.wait(lambda m: isinstance(m, P.GainsAck))
+        assert back.rate_axes == 30 and back.crc == P.gains_crc(rated) != P.gains_crc(new)
         link.send(new)
         ack = link.wait(lambda m: isinstance(m, P.GainsAck))
-        assert ack.crc == P.gains_crc(new)
+        assert ack.crc == P.gains_crc(new) and ack.rate_axes == 0
         link.send(P.GainsSave(seq=4, crc=(ack.crc + 1) & 0xFFFF))
         assert link.wait(lambda m: isinstance(m, P.Nak)).reason == NAK_REASON["crc_mismatch"]
         link.send(P.GainsSave(seq=5, crc=ack.crc))
