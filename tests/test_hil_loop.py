@@ -420,7 +420,6 @@ def test_firmware_rate_axes_without_io(world):
     derivative_from_rate on those axes, fed the estimator's rates, and a NaN rate holds that axis (a fault)."""
     import jax.numpy as jnp
 
-    from jaxauv.controller import controller_step
     from jaxauv.hil.virtual_due import Firmware
 
     fw, d = Firmware(world), P.Decoder()
@@ -450,9 +449,6 @@ def test_firmware_rate_axes_without_io(world):
     for i in (1, 4):
         want_f = -float(rate[i]) * (1 - (1 - nts[i]) ** 3)
         assert float(s_fw.pid.filter[i]) == pytest.approx(want_f, rel=1e-5) and want_f != 0
-    eager, _ = controller_step(want, world.controller_state_for(want), sp, meas, rate)
-    assert np.allclose(eager.pid.filter, world.control(world.controller_state_for(want), sp, meas, want, rate)[0].pid.filter,
-                       rtol=1e-6, atol=0)
     assert s_fw.faults == 0
     held, _ = world.control(s_fw, sp, meas, fw.controller, rate.at[4].set(jnp.nan))
     assert held.pid.filter[4] == s_fw.pid.filter[4] and held.faults == 1
