@@ -68,6 +68,41 @@ def set_derivative_from_rate(scen, mask):
     return dataclasses.replace(scen, derivative_from_rate=tuple(bool(x) for x in mask))
 
 
+def hold_arg(text: str):
+    """``--hold``: ``band=..,release=..,dwell=..,tau=..,scale=..,efilter=..`` (each one value or five separated by ``/``
+    in AXES order; band and release in the setpoint's file units m/s, m, m, deg, deg)."""
+    from jaxauv.controller import make_hold
+
+    fields = {"band": None, "release": None, "dwell": 2.0, "tau": 0.0, "scale": 1.0, "efilter": 0.0}
+    try:
+        for item in text.split(","):
+            k, v = item.split("=")
+            if k not in fields:
+                raise ValueError(k)
+            vals = [float(x) for x in v.split("/")]
+            if len(vals) not in (1, 5) or not all(math.isfinite(x) for x in vals):
+                raise ValueError(v)
+            fields[k] = vals[0] if len(vals) == 1 else vals
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: band=B,release=R,dwell=S,tau=T,scale=G,efilter=F "
+                                         "(each one value or five separated by /)") from None
+    if fields["band"] is None:
+        raise argparse.ArgumentTypeError(f"{text!r}: band= is required")
+    si = np.array([1.0, 1.0, 1.0, math.pi / 180, math.pi / 180])
+    band = np.broadcast_to(fields["band"], (5,)) * si
+    release = 2.0 * band if fields["release"] is None else np.broadcast_to(fields["release"], (5,)) * si
+    try:
+        return make_hold(band, release, fields["dwell"], fields["tau"], fields["scale"], fields["efilter"])
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--hold: {exc}") from None
+
+
+def set_hold(scen, hold):
+    """``scen`` with the controller's hold mode ``hold`` (a HoldMode in the scenario's dtype)."""
+    import jax
+    return dataclasses.replace(scen, hold=jax.tree.map(lambda x: jnp.asarray(x, scen.dt.dtype), hold))
+
+
 def set_command_filter(scen, tau):
     """``scen`` with the command low-pass ``tau`` [s] (one, or five in axis order)."""
     return dataclasses.replace(scen, command_filter=jnp.broadcast_to(jnp.asarray(tau, scen.dt.dtype), (5,)))
@@ -81,10 +116,13 @@ def with_command_filter(spec, tau):
                          cases=[(n, set_command_filter(s, tau), t) for n, s, t in spec.cases])
 
 
-def load(name, command_filter=None, derivative_from_rate=None):
-    """A tuning file of experiments/scenarios with the command low-pass and the derivative from the rate
-    set (None: as the file says)."""
+def load(name, command_filter=None, derivative_from_rate=None, hold=None):
+    """A tuning file of experiments/scenarios with the command low-pass, the derivative from the rate
+    and the hold mode set (None: as the file says)."""
     spec = with_command_filter(io.load_tuning(os.path.join(SCEN, name)), command_filter)
+    if hold is not None:
+        spec = spec._replace(scenario=set_hold(spec.scenario, hold),
+                             cases=[(n, set_hold(s, hold), t) for n, s, t in spec.cases])
     if derivative_from_rate is None:
         return spec
     mask = derivative_from_rate
@@ -138,10 +176,10 @@ def _rows(rep, plant_filter=None):
     return out
 
 
-def measure(gains, seeds, command_filter=None, derivative_from_rate=None):
-    t10 = load("table10.toml", command_filter, derivative_from_rate)
-    t4 = load("table4_perfect.toml", command_filter, derivative_from_rate)
-    t4s = load("table4_robust.toml", command_filter, derivative_from_rate)
+def measure(gains, seeds, command_filter=None, derivative_from_rate=None, hold=None):
+    t10 = load("table10.toml", command_filter, derivative_from_rate, hold)
+    t4 = load("table4_perfect.toml", command_filter, derivative_from_rate, hold)
+    t4s = load("table4_robust.toml", command_filter, derivative_from_rate, hold)
     relax = lambda spec: (lambda targ, p: targ if p == 0 else  # noqa: E731
                           targ.relaxed(spec.robust_settle_factor, spec.robust_overshoot_pct))
     doc = {}
@@ -173,6 +211,9 @@ def measure(gains, seeds, command_filter=None, derivative_from_rate=None):
     doc["command_filter_s"] = (None if t10.scenario.command_filter is None
                                else [round(float(x), 6) for x in np.asarray(t10.scenario.command_filter)])
     doc["derivative_from_rate"] = [a for a, on in zip(AXES, t10.scenario.derivative_from_rate) if on]
+    h = t10.scenario.hold
+    doc["hold"] = None if h is None else {k: [round(float(x), 6) for x in np.asarray(getattr(h, k))]
+                                          for k in ("band", "release", "dwell_s", "tau", "gain_scale", "error_tau")}
     return doc
 
 
@@ -194,6 +235,7 @@ def _print(doc):
           f"{'met' if p['met'] else 'MISSED'}")
     print(f"command low-pass: {doc['command_filter_s'] or 'none'} s; derivative from the rate: "
           f"{', '.join(doc['derivative_from_rate']) or 'none'}")
+    print(f"hold mode (SI): {doc['hold'] or 'none'}")
     print("bang-bang minimum times: " + ", ".join(f"{k} {v:.2f} s" for k, v in doc["bang_bang_time_s"].items()))
 
 
@@ -205,16 +247,21 @@ def main():
     ap.add_argument("--derivative-from-rate", type=rate_arg, default=None,
                     help="true, false or comma-separated axes (sway, heave, pitch, yaw): the derivative from the "
                          "measured rate; default: the files'")
+    ap.add_argument("--hold", type=hold_arg, default=None,
+                    help="the hold mode: band=B,release=R,dwell=S,tau=T,scale=G,efilter=F, each one value or five "
+                         "separated by / (band, release in m/s, m, m, deg, deg; dwell, tau, efilter in s; scale "
+                         "the factor on P and D while holding; efilter the mode's error low-pass); default: the "
+                         "files'")
     ap.add_argument("--before", action="store_true",
                     help="also measure the recommended gains with the files' controller (no --command-filter, "
-                         "no --derivative-from-rate): the JSON is then {before, after}")
+                         "--derivative-from-rate or --hold): the JSON is then {before, after}")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--first-seed", type=int, default=10)
     args = ap.parse_args()
     gains = io.recommended_gains() if args.gains == "recommended" else io.load_gains(args.gains)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
-    doc = measure(gains, seeds, args.command_filter, args.derivative_from_rate)
+    doc = measure(gains, seeds, args.command_filter, args.derivative_from_rate, args.hold)
     before = measure(io.recommended_gains(), seeds) if args.before else None
     if args.json:
         print(json.dumps(doc if before is None else {"before": before, "after": doc}, allow_nan=False))

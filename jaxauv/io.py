@@ -48,7 +48,9 @@ _SECTIONS: dict[str, dict[str, object]] = {
                 "kalman_accel_noise_mps2": 0.02},
     "controller": {"logic": "hard", "smoothing": 0.05, "mixer": "desaturate", "actuation": "thrust", "form": "parallel",
                    "anti_windup": True, "derivative_on_measurement": True, "output_limit": 1.0,
-                   "command_filter_s": None, "derivative_from_rate": False},
+                   "command_filter_s": None, "derivative_from_rate": False,
+                   "hold_band": None, "hold_release_band": None, "hold_dwell_s": None,
+                   "hold_command_filter_s": None, "hold_gain_scale": None, "hold_error_filter_s": None},
 }
 #: Plausibility bounds [file units], inclusive: a value outside is a typo or a unit slip, refused naming its key.
 #: A small in-pipe AUV: 0.1-1000 kg, 0.1-20 m long, in water (900-1100 kg/m^3), a pipe at most
@@ -374,6 +376,7 @@ def _scenario_and_seed(path, doc: dict):
         derivative_on_measurement=c["derivative_on_measurement"],
         command_filter=_command_filter(path, c["command_filter_s"]),
         derivative_from_rate=_derivative_from_rate(path, c, sensors),
+        hold=_hold(path, c, period),
     )
     return vehicle, scenario, seed
 
@@ -406,6 +409,60 @@ def _derivative_from_rate(path, c, sensors):
         raise ConfigError(f"{path}: {where}: sway and heave rates come from the Kalman velocity; "
                           f"[sensors] estimator is {sensors.estimator!r}")
     return mask
+
+
+#: ``[controller] hold_band`` / ``hold_release_band`` keys, AXES order, in the setpoint's units
+HOLD_BAND_KEYS = ("surge_mps", "sway_m", "heave_m", "pitch_deg", "yaw_deg")
+
+
+def _hold_band(path, key, value):
+    """An inline table of |error| bands in HOLD_BAND_KEYS (absent axes 0) -> (5,) SI list."""
+    where = f"[controller] {key}"
+    if not isinstance(value, dict) or not value:
+        raise ConfigError(f"{path}: {where}: expected a table of bands like {{sway_m = 0.002, yaw_deg = 0.08}} "
+                          f"(keys {', '.join(HOLD_BAND_KEYS)}), got {value!r}")
+    for k in value:
+        if k not in HOLD_BAND_KEYS:
+            raise ConfigError(f"{path}: {where}.{k}: unknown key (known: {', '.join(HOLD_BAND_KEYS)})")
+    out = [_number(path, f"{where}.{k}", value.get(k, 0.0), nonnegative=True) for k in HOLD_BAND_KEYS]
+    return [math.radians(x) if k.endswith("_deg") else x for k, x in zip(HOLD_BAND_KEYS, out)]
+
+
+def _one_or_five(path, key, value, lo, hi, lo_open=False):
+    where = f"[controller] {key}"
+    vals = _vector(path, where, value, 5) if isinstance(value, list) else [_number(path, where, value)]
+    for x in vals:
+        if not (lo < x if lo_open else lo <= x) or not x <= hi:
+            raise ConfigError(f"{path}: {where}: {x:g} is outside {'(' if lo_open else '['}{lo:g}, {hi:g}]")
+    return vals if len(vals) == 5 else vals[0]
+
+
+def _hold(path, c, period):
+    """``[controller] hold_*``: the hold mode (:class:`jaxauv.controller.HoldMode`), None when no key is set."""
+    from .controller import make_hold
+
+    keys = ("hold_band", "hold_release_band", "hold_dwell_s", "hold_command_filter_s", "hold_gain_scale",
+            "hold_error_filter_s")
+    if all(c[k] is None for k in keys):
+        return None
+    if c["hold_band"] is None:
+        given = next(k for k in keys if c[k] is not None)
+        raise ConfigError(f"{path}: [controller] {given}: needs [controller] hold_band (the bands that enter hold)")
+    band = _hold_band(path, "hold_band", c["hold_band"])
+    release = [2.0 * b for b in band] if c["hold_release_band"] is None else \
+        _hold_band(path, "hold_release_band", c["hold_release_band"])
+    for k, b, r in zip(HOLD_BAND_KEYS, band, release):
+        if r < b:
+            raise ConfigError(f"{path}: [controller] hold_release_band.{k}: must be >= hold_band.{k} (hysteresis)")
+    # a dwell over a minute would never hold in any run this tool makes: a unit slip (ms?)
+    dwell = _one_or_five(path, "hold_dwell_s", 2.0 if c["hold_dwell_s"] is None else c["hold_dwell_s"], period, 60.0)
+    tau = _one_or_five(path, "hold_command_filter_s",
+                       0.0 if c["hold_command_filter_s"] is None else c["hold_command_filter_s"], 0.0, 60.0)
+    scale = _one_or_five(path, "hold_gain_scale", 1.0 if c["hold_gain_scale"] is None else c["hold_gain_scale"],
+                         0.0, 1.0, lo_open=True)
+    error_tau = _one_or_five(path, "hold_error_filter_s",
+                             0.0 if c["hold_error_filter_s"] is None else c["hold_error_filter_s"], 0.0, 60.0)
+    return make_hold(band, release, dwell, tau, scale, error_tau)
 
 
 def _command_filter(path, value):

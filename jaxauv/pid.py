@@ -99,7 +99,8 @@ def pid_init(gains: Gains, derivative_input=None) -> PIDState:
 
 
 def pid_step(gains: Gains, state: PIDState, error, derivative_input, period, limit, *,
-             form: str = "parallel", anti_windup: bool = True, smooth_eps=None, angular=None, rate_mask=None):
+             form: str = "parallel", anti_windup: bool = True, smooth_eps=None, angular=None, rate_mask=None,
+             scale=None, p_error=None):
     """One sample of the five PIDs.  Returns ``(state, u)``.
 
     ``derivative_input`` is ``error`` normally, or ``-measurement`` for
@@ -110,6 +111,11 @@ def pid_step(gains: Gains, state: PIDState, error, derivative_input, period, lim
     ``rate_mask`` (a (5,) bool mask, None = no axis) marks axes whose
     ``derivative_input`` is a rate, -y' [error unit/s]: their D path is D times
     the filtered rate (module docstring), and nothing of theirs is wrapped.
+
+    ``scale`` (5,) multiplies the derivative path and ``p_error`` (5,) is
+    the error the proportional path reads (the hold mode's schedule,
+    :class:`jaxauv.controller.HoldMode`); the integrator always integrates
+    ``error``.  None (the default) is the unscheduled PID, the same arithmetic.
     """
     if rate_mask is not None and angular is not None:
         angular = angular & ~rate_mask
@@ -120,12 +126,20 @@ def pid_step(gains: Gains, state: PIDState, error, derivative_input, period, lim
     if rate_mask is not None:
         # the same filter update as below, in the same order, so the two agree to the bit
         d_path = jnp.where(rate_mask, gains.D * (state.filter + gains.N * period * diff), d_path)
-    if form == "parallel":
-        raw = gains.P * error + state.integrator + d_path
-    elif form == "ideal":
-        raw = gains.P * (error + state.integrator + d_path)
-    else:
+    if form not in ("parallel", "ideal"):
         raise ValueError(f"controller.form must be 'parallel' or 'ideal', got {form!r}")
+    integrator = state.integrator
+    if scale is None:
+        if form == "parallel":
+            raw = gains.P * error + integrator + d_path
+        else:
+            raw = gains.P * (error + integrator + d_path)
+    else:
+        d_path = scale * d_path
+        if form == "parallel":
+            raw = gains.P * p_error + integrator + d_path
+        else:
+            raw = gains.P * (p_error + integrator + d_path)
     if smooth_eps is None:
         u = jnp.clip(raw, -limit, limit)
     else:
@@ -140,7 +154,7 @@ def pid_step(gains: Gains, state: PIDState, error, derivative_input, period, lim
     new_filter = state.filter + gains.N * period * diff
     if angular is not None:
         new_filter = jnp.where(angular, wrap_angle(new_filter), new_filter)
-    new = PIDState(integrator=state.integrator + integrand, filter=new_filter)
+    new = PIDState(integrator=integrator + integrand, filter=new_filter)
     return new, u
 
 

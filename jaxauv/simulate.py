@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._util import as_float, batch_options_key, check_field, concrete_or_none, materialise
-from .controller import Controller, controller_init, controller_step, make_controller, rate_axes
+from .controller import Controller, HoldMode, controller_init, controller_step, make_controller, rate_axes
 from .dynamics import PlantInput, plant_constants
 from .pid import Gains, check_filter
 from .plant import near_wall, pipe_substeps, plant_init
@@ -52,6 +52,8 @@ class Scenario(eqx.Module):
     """(7,) delivered / commanded flow of each pump [-] (1 healthy, 0 stuck off); None is all healthy."""
     command_filter: jax.Array | None = None
     """(5,) time constant of the controller's low-pass on each axis's PID output [s]; None: no filter."""
+    hold: HoldMode | None = None
+    """The controller's hold-mode scheduling (:class:`jaxauv.controller.HoldMode`); None: none."""
     ticks: int = eqx.field(static=True, default=600)
     """Number of control periods."""
     substeps: int = eqx.field(static=True, default=10)
@@ -91,7 +93,7 @@ def make_scenario(setpoint=(0.0, 0.0, 0.0, 0.0, 0.0), *, current=(0.0, 0.0, 0.0)
                   smoothing=0.05, output_limit=1.0, form="parallel", anti_windup=True,
                   derivative_on_measurement=True, pipe_diameter=0.8, sensors: Sensors | None = None,
                   command_filter=None, derivative_from_rate=None, dtype=None,
-                  vehicle: Vehicle | None = None) -> Scenario:
+                  vehicle: Vehicle | None = None, hold: HoldMode | None = None) -> Scenario:
     """Build a :class:`Scenario` from SI values; the control period must be a multiple of dt.
 
     The default 0.8 m pipe is the built-in Table IV scenarios': the Table IV
@@ -105,6 +107,7 @@ def make_scenario(setpoint=(0.0, 0.0, 0.0, 0.0, 0.0), *, current=(0.0, 0.0, 0.0)
     constant [s] (one, or five in AXES order; None: no filter).
     ``derivative_from_rate``: the axes whose derivative comes from the
     measured rate (:func:`jaxauv.controller.rate_axes`; None: none).
+    ``hold``: the controller's hold mode (:func:`jaxauv.controller.make_hold`; None: none).
     """
     if not (np.isfinite(duration) and duration > 0):
         raise ValueError(f"simulation.duration_s must be finite and > 0, got {duration}")
@@ -126,6 +129,7 @@ def make_scenario(setpoint=(0.0, 0.0, 0.0, 0.0, 0.0), *, current=(0.0, 0.0, 0.0)
         form=form, anti_windup=anti_windup, derivative_on_measurement=derivative_on_measurement,
         command_filter=None if command_filter is None else jnp.broadcast_to(f(command_filter), (5,)),
         derivative_from_rate=rate_axes(derivative_from_rate),
+        hold=None if hold is None else jax.tree.map(f, hold),
     )
 
 
@@ -199,7 +203,7 @@ def controller_for(vehicle: Vehicle, gains: Gains, scenario: Scenario) -> Contro
         logic=scenario.logic, mixer=scenario.mixer, actuation=scenario.actuation, smoothing=scenario.smoothing,
         output_limit=scenario.output_limit, form=scenario.form, anti_windup=scenario.anti_windup,
         derivative_on_measurement=scenario.derivative_on_measurement, command_filter=scenario.command_filter,
-        derivative_from_rate=scenario.derivative_from_rate,
+        derivative_from_rate=scenario.derivative_from_rate, hold=scenario.hold,
     )
 
 

@@ -15,7 +15,13 @@ Per control tick (period Ts = substeps * dt):
    ``derivative_from_rate`` the filter takes the true rate instead, rho = -y'
    (y' = (R nu_lin)_y, (R nu_lin)_z, theta' = q cos phi - r sin phi,
    psi' = (q sin phi + r cos phi) / cos theta), ``x_f += N Ts (rho - x_f)``
-   and the D path is ``D x_f`` after that update (started at 0);
+   and the D path is ``D x_f`` after that update (started at 0); with a hold
+   mode, per axis a low-passed error ``e_f += b (e - e_f)``, b = Ts / (tau_e + Ts),
+   counts the consecutive samples with ``|e_f| < band``; the axis holds from the
+   sample that count reaches ``round(dwell / Ts)`` until one with ``|e_f| > release``,
+   while holding its P term reads s e + (1 - s) e_f instead of e, its D term is
+   multiplied by the gain scale s, and its command passes a low-pass of the hold
+   time constant;
 3. hard jet switching: per axis the sign of the command picks the + or - row
    of the switching table, rows add in Q^2 (thrust) weighted by c^2
    (``actuation="flow"``) or |c| (``actuation="thrust"``); mixer ``clip``
@@ -104,6 +110,9 @@ class OracleParams:
         # the command low-pass: None is no filter, tau = 0 passes the PID output through
         tau = scenario.command_filter
         self.tau = None if tau is None else np.broadcast_to(_f64(tau), (5,)).copy()
+        h = scenario.hold
+        self.hold = None if h is None else {k: np.broadcast_to(_f64(getattr(h, k)), (5,)).copy()
+                                            for k in ("band", "release", "dwell_s", "tau", "gain_scale", "error_tau")}
         if self.logic != "hard":
             raise NotImplementedError("the oracle implements the hard switching logic only")
         if self.mixer not in ("clip", "desaturate") or self.actuation not in ("flow", "thrust"):
@@ -206,16 +215,36 @@ def _true_rate(s):
                      (q * math.sin(phi) + r * math.cos(phi)) / math.cos(theta)])
 
 
-def _controller(p: OracleParams, xi, xf, c_prev, setpoint, meas, rate=None):
+def _hold_mode(p: OracleParams, hold, e):
+    """The hold mode's sample (perfect sensing: every error finite): updates ``hold`` = [e_f, count, mode,
+    entered] (lists of five) in place and returns the five modes."""
+    h = p.hold
+    for a in range(5):
+        b = p.Ts / (h["error_tau"][a] + p.Ts)
+        hold[0][a] = hold[0][a] + b * (e[a] - hold[0][a])
+        dwell = max(round(h["dwell_s"][a] / p.Ts), 1)
+        hold[1][a] = min(hold[1][a] + 1, dwell) if abs(hold[0][a]) < h["band"][a] else 0
+        before = hold[2][a]
+        if hold[2][a]:
+            hold[2][a] = abs(hold[0][a]) <= h["release"][a]
+        else:
+            hold[2][a] = hold[1][a] >= dwell
+        hold[3][a] = hold[2][a] and not before
+    return list(hold[2])
+
+
+def _controller(p: OracleParams, xi, xf, c_prev, setpoint, meas, rate=None, hold=None):
     """One sample; returns (xi, xf, command u, pump flows, desaturation peak, fault).
 
     ``c_prev`` is the last command, the state of the optional first-order
     low-pass c = a u + (1 - a) c_prev, a = Ts / (tau + Ts), on each PID output.
+    ``hold`` is the hold mode's state (:func:`_hold_mode`), None without one.
     """
     e = setpoint - meas
     e[4] = math.atan2(math.sin(e[4]), math.cos(e[4]))
     finite = np.isfinite(e)
     e = np.where(finite, e, 0.0)
+    modes = [False] * 5 if hold is None else _hold_mode(p, hold, e)
     d_in = np.where(finite, -meas, 0.0) if p.dom else e
     xi_new = xi.copy()
     xf_new = xf.copy()
@@ -226,10 +255,13 @@ def _controller(p: OracleParams, xi, xf, c_prev, setpoint, meas, rate=None):
         if a == 4 and not from_rate:  # yaw: the derivative path sees the wrapped difference
             diff = math.atan2(math.sin(diff), math.cos(diff))
         dpath = p.D[a] * (xf[a] + p.N[a] * p.Ts * diff) if from_rate else p.D[a] * p.N[a] * diff
+        g = p.hold["gain_scale"][a] if modes[a] else 1.0
+        ep = g * e[a] + (1.0 - g) * hold[0][a] if modes[a] else e[a]
+        dpath = g * dpath
         if p.form == "parallel":
-            raw = p.P[a] * e[a] + xi[a] + dpath
+            raw = p.P[a] * ep + xi[a] + dpath
         else:
-            raw = p.P[a] * (e[a] + xi[a] + dpath)
+            raw = p.P[a] * (ep + xi[a] + dpath)
         lim = p.limit[a]
         u[a] = lim if raw > lim else (-lim if raw < -lim else raw)
         inc = p.I[a] * p.Ts * e[a]
@@ -241,8 +273,11 @@ def _controller(p: OracleParams, xi, xf, c_prev, setpoint, meas, rate=None):
         xf_new[a] = xf[a] + p.N[a] * p.Ts * diff
         if a == 4 and not from_rate:
             xf_new[a] = math.atan2(math.sin(xf_new[a]), math.cos(xf_new[a]))
-        if p.tau is not None:
-            alpha = p.Ts / (p.tau[a] + p.Ts)
+        tau = p.hold["tau"][a] if modes[a] else (None if p.tau is None else p.tau[a])
+        if tau is None and p.hold is not None:
+            tau = 0.0
+        if tau is not None:
+            alpha = p.Ts / (tau + p.Ts)
             u[a] = alpha * u[a] + (1.0 - alpha) * c_prev[a]
     # switching logic, summed in thrust (Q^2) space
     q2 = np.zeros(7)
@@ -270,7 +305,8 @@ def oracle_rollout(vehicle, gains, scenario) -> dict:
     Returns a dict with ``t`` (N,), ``eta`` (N, 6), ``nu`` (N, 6), ``flows``
     (N, 7, commanded at the tick), ``pump_flows`` (N, 7, delivered at the start
     of the tick), ``measurement`` (N, 5), ``command`` (N, 5), ``desat_peak``
-    (N,, the desaturation divisor, 1 when inactive) and ``faults``.
+    (N,, the desaturation divisor, 1 when inactive), ``hold`` (N, 5, the hold mode of each sample; all
+    false without one) and ``faults``.
     """
     p = OracleParams(vehicle, gains, scenario)
     n = p.ticks
@@ -284,9 +320,13 @@ def oracle_rollout(vehicle, gains, scenario) -> dict:
     xf = np.where(p.rate_axes, 0.0, xf)  # a filtered rate starts at rest
     faults = 0
     u = np.zeros(5)
+    hold = None if p.hold is None else [[0.0] * 5, [0] * 5, [False] * 5, [False] * 5]
+    out["hold"] = np.zeros((n, 5), bool)
     for k in range(n):
         meas = np.array([s[6], s[1], s[2], s[4], s[5]])
-        xi, xf, u, flows, peak, fault = _controller(p, xi, xf, u, p.setpoints[k], meas, _true_rate(s))
+        xi, xf, u, flows, peak, fault = _controller(p, xi, xf, u, p.setpoints[k], meas, _true_rate(s), hold)
+        if hold is not None:
+            out["hold"][k] = hold[2]
         faults += fault
         out["eta"][k] = s[0:6]
         out["nu"][k] = s[6:12]

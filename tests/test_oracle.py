@@ -127,3 +127,31 @@ def test_rollout_matches_oracle_rate_form(vehicle):
     differenced = oracle_rollout(vehicle, _gains(), scenario())
     gap = np.max(np.abs(ref["command"] - differenced["command"]), axis=0)
     assert np.all(gap[2:] > 0.01), gap
+
+
+def test_rollout_matches_oracle_hold_mode(vehicle):
+    """The hold mode (a filtered error, a dwell, a gain scale with the integrator's bumpless take-over, the
+    hold low-pass beside the command low-pass): the vehicle starts near its setpoint, so the axes enter hold
+    within the run; a step at 2 s takes them out.  Perfect sensing, the rate form on pitch and yaw."""
+    from jaxauv.controller import make_hold
+
+    ticks = 40
+    sp = np.zeros((ticks, 5))
+    sp[20:] = [0.0, 0.03, -0.03, math.radians(2.0), math.radians(3.0)]
+    hold = make_hold(band=[0.01, 0.004, 0.004, math.radians(0.5), math.radians(0.5)],
+                     release=[0.02, 0.01, 0.01, math.radians(1.0), math.radians(1.0)], dwell_s=0.3,
+                     command_filter=[0.5, 0.3, 0.3, 0.4, 0.4], gain_scale=[0.5, 0.4, 0.5, 0.6, 0.3],
+                     error_filter=0.2, dtype=jnp.float64)
+
+    def scenario(**kw):
+        return jaxauv.make_scenario(
+            sp, current=[-0.05, 0.0, 0.0], duration=ticks * 0.1, mixer="desaturate", actuation="thrust",
+            output_limit=0.8, command_filter=[0.0, 0.2, 0.0, 0.1, 0.0], derivative_from_rate=["pitch", "yaw"],
+            eta0=[0.0, 0.001, -0.001, 0.0, math.radians(0.1), math.radians(-0.1)], **kw)
+
+    traj, ref = _compare(vehicle, _gains(), scenario(hold=hold))
+    modes = ref["hold"]
+    assert np.all(modes[:20].any(axis=0)), "some axis never entered hold"
+    assert not np.any(modes[21:24, 1:]), "the step did not take sway..yaw out of hold"
+    plain = oracle_rollout(vehicle, _gains(), scenario())
+    assert np.max(np.abs(plain["command"] - ref["command"])) > 0.01

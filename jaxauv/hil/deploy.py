@@ -54,6 +54,9 @@ def validate(gains, scenario, path: str, scenario_path: str = "scenario") -> Non
     if any(scenario.derivative_from_rate):
         raise ConfigError(f"{scenario_path}: [controller] derivative_from_rate: the firmware differences the "
                           "estimate; it has no derivative from the measured rate")
+    if scenario.hold is not None:
+        raise ConfigError(f"{scenario_path}: [controller] hold_band: the firmware has no hold mode; "
+                          "leave the hold_* keys out")
     if scenario.command_filter is not None:
         taus = np.broadcast_to(np.asarray(scenario.command_filter, np.float64), (5,))
         for axis, tau in zip(AXES, taus):

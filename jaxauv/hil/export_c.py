@@ -83,6 +83,8 @@ def check_supported(scenario):
     if any(scenario.derivative_from_rate):
         raise ValueError("[controller] derivative_from_rate: the firmware differences the estimate; it has no "
                          "derivative from the measured rate")
+    if scenario.hold is not None:
+        raise ValueError("[controller] hold_band: the firmware has no hold mode; leave the hold_* keys out")
     if scenario.command_filter is not None:
         taus = np.broadcast_to(np.asarray(scenario.command_filter, np.float64), (5,))
         if not np.all(np.isfinite(taus) & (taus >= 0) & (taus <= MAX_COMMAND_TAU_S)):

@@ -72,6 +72,9 @@ class World:
         if any(scenario.derivative_from_rate):  # the host loop and the Due pass the controller no rates
             raise ConfigError(f"{where}: [controller] derivative_from_rate: the hardware path differences "
                               f"the estimate (no measured rate reaches the controller); leave it false")
+        if scenario.hold is not None:  # the Due's controller has no hold mode to run in lockstep with
+            raise ConfigError(f"{where}: [controller] hold_band: the hardware path's controller has no hold "
+                              "mode; leave the hold_* keys out")
         self.vehicle, self.gains, self.scenario, self.seed = vehicle, gains, scenario, seed
         self.sensors = scenario.sensors
         self.dtype = vehicle.mass.dtype
