@@ -2,7 +2,7 @@
 
     python experiments/quiet_pumps.py [--seeds 4] [--first-seed 10] [--levers a,b,c,f] [--only LABELS]
                                       [--commands] [--perfect] [--command-filter TAU] [--gains FILE] [--json]
-                                      [--derivative-from-rate AXES]
+                                      [--derivative-from-rate AXES] [--hold SPEC]
     python experiments/quiet_pumps.py --search SWEEPS [--settle-weight 1] --gains G --command-filter TAU --out G2
                                       [--derivative-from-rate AXES]
 
@@ -22,6 +22,7 @@ the pole of a low-pass on a rate), with and without the low-pass.
 ``--command-filter`` puts a low-pass on every variant that does not set its own
 (one time constant [s] or five comma-separated in AXES order); ``--derivative-from-rate``
 (``true`` or axis names) the rate form on every variant that does not set its own, and on
+``--search``; ``--hold`` (as tune_targets.py's) the controller's hold mode on every variant and on
 ``--search``.  ``--perfect`` adds
 each variant's perfect-sensing targets on the paper vehicle (2 % band): the Table X
 5 deg pitch and yaw steps (settle, overshoot) and both Table IV sets (every axis's
@@ -50,7 +51,7 @@ from jaxauv.tune import make_batch, pump_activity, verify
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 # one definition of the filter option
-from tune_targets import (command_filter_arg, load, rate_arg, set_command_filter,  # noqa: E402
+from tune_targets import (command_filter_arg, hold_arg, load, rate_arg, set_command_filter,  # noqa: E402
                           set_derivative_from_rate)
 
 
@@ -292,6 +293,8 @@ def main():
     ap.add_argument("--derivative-from-rate", type=rate_arg, default=None,
                     help="the derivative from the measured rate (true or comma-separated axes) on every variant "
                          "that sets none, and on --search")
+    ap.add_argument("--hold", type=hold_arg, default=None,
+                    help="the controller's hold mode on every variant and on --search (tune_targets.py --hold)")
     ap.add_argument("--search", type=int, default=0, metavar="SWEEPS",
                     help="instead of the lever table: a coordinate search on the hard logic from --gains and "
                          "--command-filter over SEARCH_GAINS and SEARCH_TAUS, SWEEPS sweeps")
@@ -302,9 +305,10 @@ def main():
     args = ap.parse_args()
     gains = io.recommended_gains() if args.gains == "recommended" else io.load_gains(args.gains)
     rate = args.derivative_from_rate
-    spec = load("table4_robust.toml", args.command_filter, rate)
+    spec = load("table4_robust.toml", args.command_filter, rate, args.hold)
     cases = table4_cases(spec)
-    t10, t4 = load("table10.toml", args.command_filter, rate), load("table4_perfect.toml", args.command_filter, rate)
+    t10 = load("table10.toml", args.command_filter, rate, args.hold)
+    t4 = load("table4_perfect.toml", args.command_filter, rate, args.hold)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     if args.search:
         cf = args.command_filter if args.command_filter is not None else 0.0

@@ -221,7 +221,6 @@ def test_hold_mode_splits_p_scales_d_and_lags_the_command(vehicle32):
     P, D, N = (np.asarray(x, np.float64) for x in (gains.P, gains.D, gains.N))
     a = 0.1 / (tau_h + 0.1)
     c, xf = np.zeros(5), np.zeros(5)
-    moves = []
     for k in range(8):
         st, _ = controller_step(p, st, jnp.full(5, e), meas)
         ef = e * (1 - (1 - b) ** (k + 1))
@@ -235,8 +234,9 @@ def test_hold_mode_splits_p_scales_d_and_lags_the_command(vehicle32):
             new = a * u + (1 - a) * c
         np.testing.assert_allclose(np.asarray(st.hold.error), ef, rtol=1e-6)
         np.testing.assert_allclose(np.asarray(st.command), new, rtol=2e-5, atol=1e-7)
+        if k == 2:  # the switch: the command moves by a times the PID output's change, not by the change
+            np.testing.assert_allclose(np.asarray(st.command) - c, a * (u - c), rtol=2e-5, atol=1e-7)
         assert np.all(np.asarray(st.hold.mode) == (k >= 2))
-        moves.append(np.abs(new - c))
         c = new
     # past the release band: e_f = e_f + b (0.6 - e_f) > 0.25 at once, the unscheduled law, no lag
     st, _ = controller_step(p, st, jnp.full(5, 0.6), meas)
