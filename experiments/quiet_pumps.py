@@ -16,6 +16,8 @@ filter N and gain D per axis group; (b) the estimator (Kalman acceleration noise
 attitude filter's gain); (c) the mixer (the square root of the thrust demand near zero),
 measured through the per-axis command activity it is fed; (f) the controller's command
 low-pass (``[controller] command_filter_s``) at a few time constants, on all axes and per axis;
+(h) the hold mode (``[controller] hold_*``, ``HOLD_VARIANTS``) on top of the rate form on sway, pitch
+and yaw and the low-pass 1/0.1/0.1/0.1/0.1 s;
 (r) the derivative from the measured rate (``[controller] derivative_from_rate``: the Kalman
 velocity, the gyro's Euler rates) on sway, heave, pitch and yaw, with their N lowered (N is then
 the pole of a low-pass on a rate), with and without the low-pass.
@@ -52,7 +54,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 # one definition of the filter option
 from tune_targets import (command_filter_arg, hold_arg, load, rate_arg, set_command_filter,  # noqa: E402
-                          set_derivative_from_rate)
+                          set_derivative_from_rate, set_hold)
 
 
 def table4_cases(spec, band_pct=5.0):
@@ -60,11 +62,13 @@ def table4_cases(spec, band_pct=5.0):
 
 
 def with_sensors(cases, *, kalman_q=None, attitude_gain=None, actuation=None, command_filter=None,
-                 derivative_from_rate=None):
-    """The cases with the estimator's parameters, the actuation, the command low-pass or the derivative from
-    the rate (a (5,) mask) replaced (None keeps it)."""
+                 derivative_from_rate=None, hold=None):
+    """The cases with the estimator's parameters, the actuation, the command low-pass, the derivative from
+    the rate (a (5,) mask) or the hold mode (a HoldMode) replaced (None keeps it)."""
     out = []
     for name, scen, targ in cases:
+        if hold is not None:
+            scen = set_hold(scen, hold)
         if derivative_from_rate is not None:
             scen = set_derivative_from_rate(scen, derivative_from_rate)
         if actuation is not None:
@@ -124,12 +128,12 @@ def mixer_offline(gains, batch):
     return out
 
 
-def perfect_targets(gains, t10_cases, t4_cases, plants, command_filter=None, derivative_from_rate=None):
+def perfect_targets(gains, t10_cases, t4_cases, plants, command_filter=None, derivative_from_rate=None, hold=None):
     """The perfect-sensing figures on the paper vehicle, 2 % band: Table X pitch and yaw steps, Table IV sets."""
     row = {}
     for key, cases in (("X", t10_cases), ("IV", t4_cases)):
         cases = [(n, dataclasses.replace(s, sensors=None), t.with_band(2.0)) for n, s, t in cases]
-        rep = verify(gains, make_batch(with_sensors(cases, command_filter=command_filter,
+        rep = verify(gains, make_batch(with_sensors(cases, command_filter=command_filter, hold=hold,
                                                     derivative_from_rate=derivative_from_rate), plants[:1], [0]))
         row[f"perfect_{key}_meeting"] = [int(np.sum(rep.meets)), int(rep.meets.size)]
         for i, (case, _, _) in enumerate(rep.labels):
@@ -279,6 +283,39 @@ def variants(base):
                                                                      "command_filter": chosen, **est}
 
 
+#: (h) the hold mode on top of the rate form on sway, pitch, yaw and the chosen low-pass: ``tune_targets.py --hold``
+#: specifications (bands and release bands in m/s, m, m, deg, deg)
+HOLD_VARIANTS = (
+    ("tau only (scale 1)", "band=0/0.0015/0.001/0.15/0.1,release=0/0.006/0.004/0.45/0.3,dwell=2,tau=0.3,efilter=1"),
+    ("raw error + wide bands", "band=0/0.004/0.004/0.3/0.3,release=0/0.01/0.01/0.6/0.6,dwell=1,tau=0.3,scale=0.5"),
+    ("heave as the rest", "band=0/0.0015/0.0015/0.15/0.08,release=0/0.006/0.006/0.45/0.4,dwell=1,tau=0.3,"
+                          "scale=0.5,efilter=1"),
+    ("heave band 1 mm + dwell 2 s", "band=0/0.0015/0.001/0.15/0.08,release=0/0.006/0.004/0.45/0.4,dwell=2,tau=0.3,"
+                                   "scale=0.5,efilter=1"),
+    ("heave scale 0.3", "band=0/0.0015/0.001/0.15/0.1,release=0/0.006/0.004/0.45/0.3,dwell=2,"
+                        "tau=0/0.3/0.3/0.3/0.3,scale=1/0.5/0.3/0.5/0.6,efilter=1"),
+    ("yaw scale 0.3", "band=0/0.0015/0.001/0.15/0.08,release=0/0.006/0.004/0.45/0.4,dwell=2,"
+                      "tau=0/0.3/0.3/0.3/0.3,scale=1/0.5/0.5/0.5/0.3,efilter=1"),
+    ("heave tau 0.5 + yaw scale 0.6", "band=0/0.0015/0.001/0.15/0.1,release=0/0.006/0.004/0.45/0.3,dwell=2,"
+                                     "tau=0/0.3/0.5/0.3/0.3,scale=1/0.5/0.5/0.5/0.6,efilter=1"),
+    ("sway and heave tau 0.5", "band=0/0.0015/0.001/0.15/0.1,release=0/0.006/0.004/0.45/0.3,dwell=2,"
+                                    "tau=0/0.5/0.5/0.3/0.3,scale=1/0.5/0.5/0.5/0.5,efilter=1"),
+    ("sway and heave tau 0.5 + dwell 3 s", "band=0/0.0015/0.001/0.15/0.1,release=0/0.006/0.004/0.45/0.3,dwell=3,"
+                                       "tau=0/0.5/0.5/0.3/0.3,scale=1/0.5/0.5/0.5/0.5,efilter=1"),
+    ("sway and heave tau 0.5 + error filter 2 s", "band=0/0.0015/0.001/0.15/0.1,release=0/0.006/0.004/0.45/0.3,"
+                                              "dwell=2,tau=0/0.5/0.5/0.3/0.3,scale=1/0.5/0.5/0.5/0.5,efilter=2"),
+)
+
+
+def hold_variants(base):
+    rate = (False, True, False, True, True)
+    chosen = (1.0, 0.1, 0.1, 0.1, 0.1)
+    yield "h: hold", "rate sway/pitch/yaw + tau 1/0.1/0.1/0.1/0.1 (no hold)", base, {
+        "derivative_from_rate": rate, "command_filter": chosen}
+    for label, spec in HOLD_VARIANTS:
+        yield "h: hold", label, base, {"derivative_from_rate": rate, "command_filter": chosen, "hold": hold_arg(spec)}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--gains", default="recommended")
@@ -326,7 +363,7 @@ def main():
     only = None if args.only is None else set(args.only.split(","))
     levers = None if args.levers is None else set(args.levers.split(","))
     rows = []
-    for lever, label, g, sens in variants(gains):
+    for lever, label, g, sens in (*variants(gains), *hold_variants(gains)):
         if only is not None and label not in only:
             continue
         if levers is not None and lever != "base" and not levers & set(lever.split(":")[0].split("+")):
@@ -335,7 +372,7 @@ def main():
                **evaluate(g, with_sensors(cases, **sens), spec.plants, seeds, with_commands=args.commands)}
         if args.perfect:
             row.update(perfect_targets(g, t10.cases, t4.cases, t10.plants, sens.get("command_filter"),
-                                       sens.get("derivative_from_rate")))
+                                       sens.get("derivative_from_rate"), sens.get("hold")))
         rows.append(row)
         if not args.json:
             print(json.dumps(row), flush=True)
