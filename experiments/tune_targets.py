@@ -1,7 +1,7 @@
 """Every tuning target of the gradient-tuning issue, measured on the hard logic for one gains file.
 
     python experiments/tune_targets.py [--gains FILE] [--command-filter TAU] [--derivative-from-rate AXES]
-                                       [--before] [--json] [--seeds 10] [--first-seed 10]
+                                       [--hold SPEC] [--before] [--json] [--seeds 10] [--first-seed 10]
 
 Perfect sensing (2 % band, the paper's simulation condition): the Table X
 commands (5 deg pitch, 5 deg yaw, both) on the paper vehicle, the two Table IV
@@ -16,8 +16,9 @@ the settle times beside the bang-bang minimum (jaxauv.evaluate.bang_bang_time).
 ``--command-filter`` sets the controller's command low-pass (one time constant
 [s], or five comma-separated in AXES order) on every scenario the script loads, and
 ``--derivative-from-rate`` the controller's derivative from the measured rate (``true``: sway,
-heave, pitch, yaw, or comma-separated axis names); ``--before`` measures the recommended gains
-without either as well, side by side.
+heave, pitch, yaw, or comma-separated axis names), ``--hold`` the controller's hold mode
+(``band=..,release=..,dwell=..,tau=..,scale=..,efilter=..``, see ``hold_arg``); ``--before`` measures
+the recommended gains without any of them as well, side by side.
 """
 
 import argparse
