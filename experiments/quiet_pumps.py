@@ -304,6 +304,8 @@ HOLD_VARIANTS = (
                                        "tau=0/0.5/0.5/0.3/0.3,scale=1/0.5/0.5/0.5/0.5,efilter=1"),
     ("sway and heave tau 0.5 + error filter 2 s", "band=0/0.0015/0.001/0.15/0.1,release=0/0.006/0.004/0.45/0.3,"
                                               "dwell=2,tau=0/0.5/0.5/0.3/0.3,scale=1/0.5/0.5/0.5/0.5,efilter=2"),
+    ("the same + sway and heave tau 0.7 (recommended)", "band=0/0.0015/0.001/0.15/0.1,release=0/0.006/0.004/0.45/0.3,"
+                                                         "dwell=2,tau=0/0.7/0.7/0.3/0.3,scale=1/0.5/0.5/0.5/0.5,efilter=2"),
 )
 
 

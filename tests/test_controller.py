@@ -350,3 +350,25 @@ def test_hold_keys_load_in_si_and_the_hardware_paths_refuse_them(tmp_path):
         validate(recommended_gains(), scen, "g.json", str(f))
     with pytest.raises(ConfigError, match=r"held.toml: \[controller\] hold_band: the hardware path"):
         World(vehicle, recommended_gains(), scen, seed, where=str(f))
+
+
+def test_the_shipped_quiet_scenario_is_the_documented_hold_configuration():
+    """jaxauv/data/table4_set1_quiet.toml carries the hold configuration docs/model.md §13 measured
+    (tune_targets.py --hold with these values): the same numbers in SI, and Table IV set 1 otherwise."""
+    from importlib import resources
+
+    from jaxauv.io import load_scenario
+
+    _, quiet = load_scenario(str(resources.files("jaxauv") / "data" / "table4_set1_quiet.toml"))
+    _, plain = load_scenario(str(resources.files("jaxauv") / "data" / "table4_set1.toml"))
+    np.testing.assert_array_equal(np.asarray(quiet.setpoint), np.asarray(plain.setpoint))
+    assert plain.hold is None and quiet.derivative_from_rate == (False, True, False, True, True)
+    np.testing.assert_allclose(np.asarray(quiet.command_filter), [1.0, 0.1, 0.1, 0.1, 0.1])
+    h = quiet.hold
+    d = np.pi / 180
+    np.testing.assert_allclose(np.asarray(h.band), [0, 0.0015, 0.001, 0.15 * d, 0.1 * d], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(h.release), [0, 0.006, 0.004, 0.45 * d, 0.3 * d], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(h.dwell_s), 2.0)
+    np.testing.assert_allclose(np.asarray(h.error_tau), 2.0)
+    np.testing.assert_allclose(np.asarray(h.gain_scale), [1.0, 0.5, 0.5, 0.5, 0.5])
+    np.testing.assert_allclose(np.asarray(h.tau), [0.0, 0.7, 0.7, 0.3, 0.3], rtol=1e-6)
