@@ -55,6 +55,9 @@ def validate(gains, scenario, path: str, scenario_path: str = "scenario") -> Non
     if (rate[1] or rate[2]) and (scenario.sensors is None or scenario.sensors.estimator != "kalman"):
         raise ConfigError(f"{scenario_path}: [controller] derivative_from_rate: the firmware's sway and heave "
                           "rates are the Kalman velocity; they need [sensors] estimator = \"kalman\"")
+    if scenario.hold is not None:
+        raise ConfigError(f"{scenario_path}: [controller] hold_band: the firmware has no hold mode; "
+                          "leave the hold_* keys out")
     if scenario.command_filter is not None:
         taus = np.broadcast_to(np.asarray(scenario.command_filter, np.float64), (5,))
         for axis, tau in zip(AXES, taus):

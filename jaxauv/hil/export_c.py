@@ -88,6 +88,8 @@ def check_supported(scenario):
     if (rate[1] or rate[2]) and (scenario.sensors is None or scenario.sensors.estimator != "kalman"):
         raise ValueError("[controller] derivative_from_rate: the firmware's sway and heave rates are the Kalman "
                          "velocity; they need [sensors] estimator = \"kalman\"")
+    if scenario.hold is not None:
+        raise ValueError("[controller] hold_band: the firmware has no hold mode; leave the hold_* keys out")
     if scenario.command_filter is not None:
         taus = np.broadcast_to(np.asarray(scenario.command_filter, np.float64), (5,))
         if not np.all(np.isfinite(taus) & (taus >= 0) & (taus <= MAX_COMMAND_TAU_S)):

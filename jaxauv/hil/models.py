@@ -73,6 +73,9 @@ class World:
         if (rate[1] or rate[2]) and scenario.sensors.estimator != "kalman":  # as the firmware (rate_axes)
             raise ConfigError(f"{where}: [controller] derivative_from_rate: sway and heave rates are the Kalman "
                               f"velocity; [sensors] estimator is {scenario.sensors.estimator!r}")
+        if scenario.hold is not None:  # the Due's controller has no hold mode to run in lockstep with
+            raise ConfigError(f"{where}: [controller] hold_band: the hardware path's controller has no hold "
+                              "mode; leave the hold_* keys out")
         self.vehicle, self.gains, self.scenario, self.seed = vehicle, gains, scenario, seed
         self.sensors = scenario.sensors
         self.dtype = vehicle.mass.dtype
