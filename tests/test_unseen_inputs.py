@@ -231,17 +231,19 @@ def test_a_tuning_cases_current_has_the_scenarios_bounds(tmp_path, capsys):
     assert code == 2 and f"{path}: [cases[0]] surge_mps: -5 is implausible (expected -2 to 2" in err
 
 
-def test_the_hardware_path_refuses_the_measured_rate_derivative_by_its_key(tmp_path, capsys):
-    """The firmware and the host loop pass the controller no rates: export-c failed with the internal
-    'controller_step: derivative_from_rate is set but no rate was passed'."""
-    path = tmp_path / "s.toml"
-    path.write_text("[controller]\nderivative_from_rate = [\"pitch\"]\n[simulation]\nduration_s = 2.0\n")
-    code, err = _error(capsys, ["virtual-due", "--scenario", str(path)])
-    assert code == 2 and f"{path}: [controller] derivative_from_rate: the hardware path" in err, err
+def test_the_hardware_path_refuses_the_hold_mode_by_its_key_and_takes_the_rate_derivative(tmp_path, capsys):
+    """The firmware runs the derivative from the measured rate (export-c, deploy and the HIL world take
+    it) but has no hold mode: that is refused by its key, before any port or child process opens."""
     from jaxauv.hil.export_c import check_supported  # export-c and pil (export-c runs in a child process)
     from jaxauv.io import load_scenario
 
-    with pytest.raises(ValueError, match=r"^\[controller\] derivative_from_rate: the firmware"):
+    path = tmp_path / "s.toml"
+    path.write_text("[controller]\nderivative_from_rate = [\"pitch\"]\n[simulation]\nduration_s = 2.0\n")
+    check_supported(load_scenario(path)[1])  # no error: the firmware has the rate form
+    path.write_text("[controller]\nhold_band = {yaw_deg = 0.1}\n[simulation]\nduration_s = 2.0\n")
+    code, err = _error(capsys, ["virtual-due", "--scenario", str(path)])
+    assert code == 2 and f"{path}: [controller] hold_band: the hardware path" in err, err
+    with pytest.raises(ValueError, match=r"^\[controller\] hold_band: the firmware has no hold mode"):
         check_supported(load_scenario(path)[1])
 
 
