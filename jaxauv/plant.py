@@ -118,7 +118,7 @@ def near_wall(wall: WallConstants, state: PlantState, horizon):
 
 def pipe_substeps(params: Vehicle | PlantConstants, state: PlantState, inputs: PlantInput, dt, n: int,
                   wall: WallConstants | None, *, vectorised: bool = False,
-                  skip_far: bool = False) -> tuple[PlantState, ContactRecord]:
+                  skip_far: bool = False, unroll: int | bool = 1) -> tuple[PlantState, ContactRecord]:
     """:func:`plant_substeps` inside the pipe: the state after ``n`` steps and the tick's strongest contact.
 
     The contact record is the peak over the substeps' start states (each RK4
@@ -129,11 +129,17 @@ def pipe_substeps(params: Vehicle | PlantConstants, state: PlantState, inputs: P
     hull cannot reach the wall this period (a ``lax.cond``; the same numbers
     with the hard contact, whose force is exactly zero there).  It pays off
     for one vehicle only: under ``vmap`` a cond computes both branches.
+
+    ``unroll`` is ``lax.scan``'s: how many substeps one loop iteration holds
+    (True: all ``n``, no loop).  The same steps in the same order; XLA may fuse
+    an unrolled body differently, so values agree to float rounding.
     """
     if skip_far and wall is not None:
         return jax.lax.cond(near_wall(wall, state, n * dt),
-                            lambda: pipe_substeps(params, state, inputs, dt, n, wall, vectorised=vectorised),
-                            lambda: pipe_substeps(params, state, inputs, dt, n, None, vectorised=vectorised))
+                            lambda: pipe_substeps(params, state, inputs, dt, n, wall, vectorised=vectorised,
+                                                  unroll=unroll),
+                            lambda: pipe_substeps(params, state, inputs, dt, n, None, vectorised=vectorised,
+                                                  unroll=unroll))
     k = _constants(params)
     dtype = state.eta.dtype
     fold = (lambda rec, ends: rec) if wall is None else (lambda rec, ends: record_peak(wall, rec, ends))
@@ -142,7 +148,7 @@ def pipe_substeps(params: Vehicle | PlantConstants, state: PlantState, inputs: P
             x, rec = carry
             x, ends = _rk4_arrays(k, x, inputs, dt, wall)
             return (x, fold(rec, ends)), None
-        (state, rec), _ = jax.lax.scan(body_arrays, (state, no_contact(dtype)), None, length=n)
+        (state, rec), _ = jax.lax.scan(body_arrays, (state, no_contact(dtype)), None, length=n, unroll=unroll)
         return state, finish_record(rec)
     command = tuple(inputs.flow_command[i] for i in range(7))
     current = tuple(inputs.current[i] for i in range(3))
@@ -151,5 +157,5 @@ def pipe_substeps(params: Vehicle | PlantConstants, state: PlantState, inputs: P
         c, rec = carry
         c, ends = _rk4_components(k, c, command, current, dt, wall)
         return (c, fold(rec, ends)), None
-    (comps, rec), _ = jax.lax.scan(body, (_unpack(state), no_contact(dtype)), None, length=n)
+    (comps, rec), _ = jax.lax.scan(body, (_unpack(state), no_contact(dtype)), None, length=n, unroll=unroll)
     return _pack(comps), finish_record(rec)

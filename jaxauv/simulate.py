@@ -222,7 +222,8 @@ def trace_count() -> int:
 def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
             vectorised: bool = False, gradient_window: int | None = None, skip_far: bool = False,
             batch_axis: str | tuple | None = None, flat_carry: bool = False,
-            checkpoint_ticks: bool = False, _sensor_arrays: bool = False) -> Trajectory:
+            checkpoint_ticks: bool = False, unroll_substeps: int | bool = 1,
+            _sensor_arrays: bool = False) -> Trajectory:
     """Un-jitted closed loop (compose it inside your own jit / vmap / grad).
 
     ``vectorised=True`` selects the plant layout made for ``jax.vmap`` over many
@@ -261,6 +262,12 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
     intermediates (its plant substeps included) on the way back.  The same
     arithmetic (values and derivatives agree to float rounding: XLA fuses the
     rematerialised program differently); only reverse mode's cost moves.
+
+    ``unroll_substeps`` unrolls the plant's substep loop inside a tick
+    (``lax.scan``'s ``unroll``: that many substeps per loop iteration, True
+    for all of them): the same RK4 steps in the same order, values equal to
+    float rounding; only the compiled loop's shape moves (the tuning loss's
+    option, :class:`jaxauv.tune.LossConfig`).
 
     With ``vectorised`` the sensor chain runs on its batched layout too
     (:func:`jaxauv.sensors.sensors_step_components`, the same numbers);
@@ -311,11 +318,13 @@ def rollout(vehicle: Vehicle, gains: Gains, scenario: Scenario, *, key=None,
         if skip_far and wall is not None and batch_axis is not None:
             near = jax.lax.psum(near_wall(wall, plant, scenario.substeps * dt).astype(jnp.int32), batch_axis) > 0
             nxt, touch = jax.lax.cond(
-                near, lambda: pipe_substeps(consts, plant, inputs, dt, scenario.substeps, wall, vectorised=vectorised),
-                lambda: pipe_substeps(consts, plant, inputs, dt, scenario.substeps, None, vectorised=vectorised))
+                near, lambda: pipe_substeps(consts, plant, inputs, dt, scenario.substeps, wall, vectorised=vectorised,
+                                            unroll=unroll_substeps),
+                lambda: pipe_substeps(consts, plant, inputs, dt, scenario.substeps, None, vectorised=vectorised,
+                                      unroll=unroll_substeps))
         else:
             nxt, touch = pipe_substeps(consts, plant, inputs, dt, scenario.substeps, wall, vectorised=vectorised,
-                                       skip_far=skip_far)
+                                       skip_far=skip_far, unroll=unroll_substeps)
         clearance = wall_clearance(pipe, hull_radius, plant.eta, length)
         hit = touch.force > 0  # (the angle's inputs are guarded too: atan2(0, 0) has a NaN gradient)
         angle = jnp.where(hit, contact_angle(touch.ny, jnp.where(hit, touch.nz, -1.0)), 0.0)

@@ -196,3 +196,35 @@ def test_rate_form_batched_sensor_layout_equals_single_runs(vehicle32):
         np.testing.assert_allclose(np.asarray(batch.command[i]), np.asarray(one.command), rtol=0, atol=2e-5)
     # the two keys' noise reaches the derivative path: their commands differ
     assert float(np.max(np.abs(np.asarray(batch.command[0] - batch.command[1])))) > 1e-4
+
+
+def _scan_unrolls(jaxpr, length):
+    # the unroll parameter of every scan of that length in a (closed) jaxpr, nested ones included
+    found = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan" and eqn.params["length"] == length:
+            found.append(eqn.params["unroll"])
+        for p in eqn.params.values():
+            for sub in (p if isinstance(p, (tuple, list)) else (p,)):
+                inner = getattr(sub, "jaxpr", None)
+                if inner is not None:
+                    found += _scan_unrolls(getattr(inner, "jaxpr", inner), length)
+    return found
+
+
+def test_unrolled_substeps_keep_the_values(short):
+    """``rollout(unroll_substeps=k)`` unrolls the plant's 10-substep loop (the scan's unroll parameter,
+    seen in the traced program, a k that does not divide 10 included) and the fully unrolled loop gives
+    the rolled loop's values to float rounding; the pipe wall and the -0.05 m/s current are on."""
+    v, g = jaxauv.paper_vehicle(), recommended_gains()
+    ref = jaxauv.simulate(v, g, short)  # compiled by the first test of this module already
+    for k in (10, 3):
+        fn = lambda v, g, s, k=k: jaxauv.rollout(v, g, s, skip_far=True, unroll_substeps=k)  # noqa: E731
+        assert set(_scan_unrolls(jax.make_jaxpr(fn)(v, g, short).jaxpr, short.substeps)) == {k}
+    got = eqx.filter_jit(lambda v, g, s: jaxauv.rollout(v, g, s, skip_far=True, unroll_substeps=10))(v, g, short)
+    for f in ("eta", "nu", "flows", "pump_flows", "wall_clearance"):
+        np.testing.assert_allclose(np.asarray(getattr(got, f)), np.asarray(getattr(ref, f)), rtol=1e-5,
+                                   atol=1e-6, err_msg=f"unrolled: {f}")
+    assert set(_scan_unrolls(jax.make_jaxpr(lambda v, g, s: jaxauv.rollout(v, g, s))(v, g, short).jaxpr,
+                             short.substeps)) == {1}
+    assert float(np.max(np.abs(np.asarray(ref.eta[-1, 1:3])))) > 0.003  # the vehicle really moved
