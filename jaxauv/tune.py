@@ -171,7 +171,25 @@ class LossConfig:
     machine neither split measured more than 1.15x faster: XLA:CPU ran the halves one after the
     other (docs/model.md §13), so the default is one device."""
 
+    unroll_substeps: int = 1
+    """Plant substeps per iteration of the substep loop inside a tick (``lax.scan``'s ``unroll``,
+    :func:`jaxauv.simulate.rollout`; the same steps, values equal to float rounding) [-]."""
+    jacobian_shared_seeds: bool = False
+    """Levenberg-Marquardt only: members that differ only in their noise seed (the same case
+    and plant) share one Jacobian, computed on the first seed of each, and every other member's
+    rows are copies of it.  An inexact Jacobian only steers: the residuals that accept or
+    reject a step and the hard check stay every member's own.  General for any batch with
+    several seeds (the Jacobian's cost divides by their count) [-]."""
+    jacobian_substeps: int = 0
+    """Levenberg-Marquardt only: the Jacobian's rollouts take this many plant substeps per
+    control period (a coarser RK4 step, the period unchanged; 0: the scenario's own).  Checked
+    against the pump lag's RK4 stability limit (``io.RK4_STABLE``) [-]."""
+
     def __post_init__(self):
+        for k in ("unroll_substeps", "jacobian_substeps"):
+            v = getattr(self, k)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= (k == "unroll_substeps")):
+                raise ValueError(f"tuning.{k} must be an integer >= {int(k == 'unroll_substeps')}, got {v!r}")
         if self.aggregate not in ("mean", "cvar", "max"):
             raise ValueError(f"tuning.aggregate must be mean, cvar or max, got {self.aggregate!r}")
         if not 0 < self.cvar_alpha <= 1:
@@ -464,7 +482,7 @@ def batch_member_residuals(gains: Gains, batch: Batch, cfg: LossConfig, gradient
     def one(v, s, k, t):
         traj = rollout(v, gains, s, key=k, vectorised=cfg.vectorised, gradient_window=gradient_window,
                        skip_far=cfg.skip_far, batch_axis=(_MEMBERS, *outer_axes), flat_carry=cfg.flat_carry,
-                       checkpoint_ticks=cfg.checkpoint_ticks)
+                       checkpoint_ticks=cfg.checkpoint_ticks, unroll_substeps=cfg.unroll_substeps)
         return case_residuals(traj, t, cfg, v.pumps.max_flow)
     key_axis = None if batch.keys is None else 0
     return jax.vmap(one, in_axes=(0, 0, key_axis, 0), axis_name=_MEMBERS)(batch.vehicles, batch.scenarios, batch.keys,
@@ -521,6 +539,75 @@ def _residuals_and_jacobian(theta, gmap, batch, cfg):
         return r, r  # one rollout: the residual rides along as the aux output
     jac, r = jax.jacfwd(f, has_aux=True)(theta)
     return r, jac
+
+
+def jacobian_plan(batch, cfg: LossConfig):
+    """What the Jacobian of ``batch``'s residuals is computed on (host side, static): per part, None
+    (the exact Jacobian of every member) or ``(representatives, owner, substeps)``: the members whose
+    rollouts are differentiated, the representative each member's rows are copied from, and the
+    plant substeps per period of those rollouts (:attr:`LossConfig.jacobian_shared_seeds`,
+    :attr:`LossConfig.jacobian_substeps`).  Members are grouped by their (case, plant) labels and
+    only where their vehicle, scenario and targets are equal, so only the noise key differs."""
+    if isinstance(batch, Batches):
+        return tuple(jacobian_plan(b, batch.config(i, cfg)) for i, b in enumerate(batch.parts))
+    if not (cfg.jacobian_shared_seeds or cfg.jacobian_substeps):
+        return None
+    owner, reps = [], []
+    if cfg.jacobian_shared_seeds:
+        shared = [np.asarray(x) for x in jax.tree.leaves((batch.vehicles, batch.scenarios, batch.targets))]
+        first = {}
+        for i, (case, plant, _) in enumerate(batch.labels):
+            j = first.get((case, plant))
+            if j is not None and all(np.array_equal(x[i], x[j], equal_nan=True) for x in shared):
+                owner.append(reps.index(j))
+                continue
+            first.setdefault((case, plant), i)
+            owner.append(len(reps))
+            reps.append(i)
+    else:
+        reps, owner = list(range(batch.size)), list(range(batch.size))
+    substeps = cfg.jacobian_substeps or batch.scenarios.substeps
+    if cfg.jacobian_substeps:
+        from .io import RK4_STABLE
+        period = np.asarray(batch.scenarios.dt) * batch.scenarios.substeps
+        tau = np.asarray(batch.vehicles.pumps.time_constant)
+        if np.any(period / substeps > RK4_STABLE * tau):
+            raise ValueError(f"tuning.jacobian_substeps = {substeps}: a {float(np.max(period)) / substeps:g} s RK4 "
+                             f"step is beyond the pump lag's stability limit ({RK4_STABLE:g} x "
+                             f"{float(np.min(tau)):g} s)")
+    return tuple(reps), tuple(owner), int(substeps)
+
+
+def _plan_batch(batch: Batch, plan) -> Batch:
+    # the representatives' members, their scenarios at the plan's substeps (the control period kept)
+    reps, _, substeps = plan
+    idx = np.asarray(reps)
+    take = lambda x: x[idx]  # noqa: E731
+    scen = jax.tree.map(take, batch.scenarios)
+    if substeps != scen.substeps:
+        scen = dataclasses.replace(scen, dt=scen.dt * (scen.substeps / substeps), substeps=substeps)
+    return Batch(vehicles=jax.tree.map(take, batch.vehicles), scenarios=scen,
+                 keys=None if batch.keys is None else batch.keys[idx], targets=jax.tree.map(take, batch.targets),
+                 labels=tuple(batch.labels[i] for i in reps))
+
+
+def _planned_jacobian(theta, gmap, batch, cfg, plan):
+    """The residuals of every member (exact) and the Jacobian ``plan`` (:func:`jacobian_plan`) makes."""
+    if isinstance(batch, Batches):
+        parts = [_planned_jacobian(theta, gmap, b, batch.config(i, cfg), p)
+                 for i, (b, p) in enumerate(zip(batch.parts, plan))]
+        return tuple(jnp.concatenate([math.sqrt(w) * x[k] for x, w in zip(parts, batch.weights)])
+                     for k in (0, 1))
+    if plan is None:
+        return _residuals_and_jacobian(theta, gmap, batch, cfg)
+    sub = _plan_batch(batch, plan)
+    n = math.sqrt(batch.size)
+
+    def f(th):  # the representatives' residuals, scaled as the whole batch's (batch_residuals)
+        return batch_member_residuals(gmap.gains(th), sub, cfg)[0] / n
+    jac = jax.jacfwd(f)(theta)  # (representatives, R, n)
+    jac = jac[np.asarray(plan[1])]
+    return batch_residuals(theta, gmap, batch, cfg), jac.reshape(-1, jac.shape[-1])
 
 
 def _residuals_and_jvps(theta, tangents, gmap, batch, cfg):
@@ -587,6 +674,7 @@ def _jitted(options: tuple):
     # cached per option set (module level), so repeated tunes of the same shapes reuse one compilation
     kw = {"compiler_options": dict(options)} if options else {}
     return {"jacobian": eqx.filter_jit(_residuals_and_jacobian, **kw),
+            "planned_jacobian": eqx.filter_jit(_planned_jacobian, **kw),
             "residuals": eqx.filter_jit(batch_residuals, **kw),
             "loss_and_grad": eqx.filter_jit(jax.value_and_grad(batch_loss, has_aux=True), **kw),
             "population": eqx.filter_jit(_population, **kw),
@@ -605,21 +693,32 @@ def _n_devices(cfg: LossConfig) -> int:
 
 
 def _lm_jacobian(theta, gmap, batch, cfg):
+    plan = jacobian_plan(batch, cfg)
+    if plan is not None and (not isinstance(batch, Batches) or any(p is not None for p in plan)):
+        if _n_devices(cfg) > 1:
+            raise ValueError("tuning: the shared-seed or coarse Jacobian runs on one device (host_devices = 1)")
+        return _jitted(_options(cfg))["planned_jacobian"](theta, gmap, batch, cfg, plan)
     n = _n_devices(cfg)
     if n > 1:
         return _jitted(_options(cfg))["jacobian_split"](theta, gmap, batch, cfg, n)
     return _jitted(_options(cfg))["jacobian"](theta, gmap, batch, cfg)
 
 
+def _value_config(cfg: LossConfig) -> LossConfig:
+    # the Jacobian's options do not touch a value or a gradient: one compiled program for all of them
+    return dataclasses.replace(cfg, jacobian_shared_seeds=False, jacobian_substeps=0)
+
+
 def _lm_residuals(theta, gmap, batch, cfg):
-    return _jitted(_options(cfg))["residuals"](theta, gmap, batch, cfg)
+    return _jitted(_options(cfg))["residuals"](theta, gmap, batch, _value_config(cfg))
 
 
 def _loss_and_grad(theta, gmap, batch, cfg, gradient_window=None):
-    return _jitted(_options(cfg))["loss_and_grad"](theta, gmap, batch, cfg, gradient_window)
+    return _jitted(_options(cfg))["loss_and_grad"](theta, gmap, batch, _value_config(cfg), gradient_window)
 
 
 def _population_loss(thetas, gmap, batch, cfg):
+    cfg = _value_config(cfg)
     n = _n_devices(cfg)
     if n > 1:
         return _jitted(_options(cfg))["population_split"](thetas, gmap, batch, cfg, n)

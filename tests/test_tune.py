@@ -612,3 +612,67 @@ def test_jacobian_and_population_split_over_two_host_devices_keep_their_values()
     assert p1.shape == (3,) and np.ptp(p1) > 1e-3
     np.testing.assert_allclose(p1, p_direct, rtol=1e-6)
     np.testing.assert_allclose(p2, p1, rtol=1e-6)
+
+
+def test_inexact_jacobians_for_lm_against_the_exact_one():
+    """``LossConfig.jacobian_shared_seeds``: members that differ only in their seed share one Jacobian,
+    computed on the first seed of each (case, plant): on members that are equal it is the exact Jacobian,
+    and a member whose arrays differ is not grouped.  ``jacobian_substeps``: the Jacobian's rollouts at a
+    coarser RK4 step (the period kept) stay close to the exact rollouts, and a step beyond the pump lag's
+    RK4 limit is refused.  The residuals are always every member's own.  (The coarse Jacobian's own
+    program is not compiled here, to save a minute: the race in experiments/tune_compare.py runs it.)"""
+    import dataclasses
+
+    from jaxauv.tune import Batch, Batches, _lm_residuals, _plan_batch, jacobian_plan
+    vehicle = jaxauv.paper_vehicle()
+
+    def open_water(s):  # no wall: a smaller program to compile three times (the contact is not what is tested)
+        return for_gradients(dataclasses.replace(s, pipe=dataclasses.replace(s.pipe, wall=None)))
+    scen = open_water(make_scenario(PITCH5, duration=2.0))
+    yaw = open_water(make_scenario((0.0, 0.0, 0.0, 0.0, math.radians(5.0)), duration=2.0))
+    tp = Targets.from_dict({"pitch": {"overshoot_pct": 1.0, "settling_time_s": 1.0}})
+    ty = Targets.from_dict({"yaw": {"overshoot_pct": 1.0, "settling_time_s": 1.0}})
+    two = make_batch([("p", scen, tp), ("y", yaw, ty)], [("paper", vehicle)], [0])
+    idx = np.array([0, 0, 1, 1])  # each case twice, as two noise seeds of a sensors-on batch would be
+    take = lambda x: x[idx]  # noqa: E731
+    batch = Batch(vehicles=jax.tree.map(take, two.vehicles), scenarios=jax.tree.map(take, two.scenarios),
+                  keys=None, targets=jax.tree.map(take, two.targets),
+                  labels=(("p", "paper", 0), ("p", "paper", 1), ("y", "paper", 0), ("y", "paper", 1)))
+    gmap = GainMap(base=io.load_gains(HAND), period=jnp.asarray(0.1, jnp.float32),
+                   free=(("P", 3), ("P", 4)))
+    th = gmap.theta0()
+    cfg = LossConfig()
+    shared = dataclasses.replace(cfg, jacobian_shared_seeds=True)
+    coarse = dataclasses.replace(shared, jacobian_substeps=5)
+    assert jacobian_plan(batch, cfg) is None
+    assert jacobian_plan(batch, shared) == ((0, 2), (0, 0, 1, 1), 10)
+    assert jacobian_plan(Batches(parts=(batch, two)), coarse) == (((0, 2), (0, 0, 1, 1), 5), ((0, 1), (0, 1), 5))
+    # the same label but other targets: not the same member up to its seed, so not grouped
+    other = dataclasses.replace(batch, targets=jax.tree.map(lambda x: x.at[1].multiply(2.0), batch.targets))
+    assert jacobian_plan(other, shared)[:2] == ((0, 1, 2), (0, 1, 2, 2))
+    sub = _plan_batch(batch, jacobian_plan(batch, coarse))
+    assert sub.scenarios.substeps == 5 and sub.labels == (batch.labels[0], batch.labels[2])
+    np.testing.assert_allclose(np.asarray(sub.scenarios.dt), 0.02, rtol=1e-6)
+    fast_pumps = dataclasses.replace(batch, vehicles=eqx.tree_at(
+        lambda v: v.pumps.time_constant, batch.vehicles, jnp.full(4, 0.005, jnp.float32)))
+    with pytest.raises(ValueError, match="jacobian_substeps = 5.*stability"):
+        jacobian_plan(fast_pumps, coarse)
+    with pytest.raises(ValueError, match="unroll_substeps"):
+        LossConfig(unroll_substeps=0)
+
+    # two Jacobian compiles (each a minute on the 2 cores): the exact one and the shared one
+    r0, j0 = (np.asarray(x, np.float64) for x in _lm_jacobian(th, gmap, batch, cfg))
+    r1, j1 = (np.asarray(x, np.float64) for x in _lm_jacobian(th, gmap, batch, shared))
+    assert j0.shape == j1.shape == (r0.size, 2)
+    np.testing.assert_allclose(r1, r0, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(j1, j0, rtol=1e-5, atol=1e-7 * np.max(np.abs(j0)))
+    rows = j1.reshape(4, -1, 2)
+    np.testing.assert_array_equal(rows[1], rows[0])  # member 1's rows are member 0's copy
+    half = j0.shape[0] // 2  # the pitch case's rows: pitch's P acts, yaw's hardly
+    assert np.max(np.abs(j0[:half, 0])) > 10 * np.max(np.abs(j0[:half, 1]))
+    # the coarse plan's rollouts (5 RK4 steps of 0.02 s per period) against the exact members' residuals
+    # (scaled as a batch of 2, not 4): close, not equal
+    rc = np.asarray(_lm_residuals(th, gmap, sub, cfg), np.float64).reshape(2, -1) * math.sqrt(2.0)
+    fine = r0.reshape(4, -1)[[0, 2]] * 2.0
+    err = np.max(np.abs(rc - fine)) / np.max(np.abs(fine))
+    assert 0 < err < 1e-4
