@@ -11,7 +11,10 @@ loss (``before``: the tree carry and the wall contact computed every period;
 ``wall``: the batch skips the contact when no member is near the wall;
 ``after``: that and the flat carry, the tuner's default; ``batched``: ``after`` in the batched
 plant layout, ``vectorised=True``; ``noremat``: ``after`` without the
-checkpointed tick, ``checkpoint_ticks=False``) it times the forward
+checkpointed tick, ``checkpoint_ticks=False``; ``unrolled`` / ``unroll2``: ``after`` with the plant's 10 substeps
+per tick unrolled fully / by 2, ``unroll_substeps``; ``shared``, ``coarse5``, ``shared_coarse5``: the
+inexact Jacobians LM may steer with, ``jacobian_shared_seeds`` and ``jacobian_substeps = 5``, whose
+cost is reported as ``lm_jacobian_s``, not as the true ``jacfwd_s``) it times the forward
 residuals, value_and_grad of the summed loss (reverse) and the jacfwd of the
 residuals (forward mode over the free log-gains): medians of repeated calls
 after compilation.  ``split`` is the jacfwd with its tangents split over
@@ -59,10 +62,16 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 LAYOUTS = {"before": dict(skip_far=False, flat_carry=False), "wall": dict(skip_far=True, flat_carry=False),
            "after": dict(skip_far=True, flat_carry=True),
            "batched": dict(skip_far=True, flat_carry=True, vectorised=True),
-           "noremat": dict(skip_far=True, flat_carry=True, checkpoint_ticks=False)}
+           "noremat": dict(skip_far=True, flat_carry=True, checkpoint_ticks=False),
+           "unrolled": dict(skip_far=True, flat_carry=True, unroll_substeps=10),
+           "unroll2": dict(skip_far=True, flat_carry=True, unroll_substeps=2),
+           # inexact Jacobians for LM (LossConfig.jacobian_*): their cost is reported as lm_jacobian_s, never as jacfwd_s
+           "shared": dict(skip_far=True, flat_carry=True, jacobian_shared_seeds=True),
+           "coarse5": dict(skip_far=True, flat_carry=True, jacobian_substeps=5),
+           "shared_coarse5": dict(skip_far=True, flat_carry=True, jacobian_shared_seeds=True, jacobian_substeps=5)}
 
 
-def median_seconds(fn, repeats):
+def median_seconds(fn, repeats, label=""):
     t = time.perf_counter()
     jax.block_until_ready(fn())
     compile_s = time.perf_counter() - t
@@ -71,6 +80,9 @@ def median_seconds(fn, repeats):
         t = time.perf_counter()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t)
+    if label:  # progress on stderr: a long compile later in the row does not hide this figure
+        print(json.dumps({label: {"median_s": float(np.median(times)), "compile_s": compile_s,
+                                  "load_1min": os.getloadavg()[0]}}), file=sys.stderr, flush=True)
     return float(np.median(times)), compile_s
 
 
@@ -125,15 +137,17 @@ def main():
         cfg = dataclasses.replace(spec.loss, **LAYOUTS[name])
         row = {"load_1min": os.getloadavg()[0]}
         row["forward_s"], row["forward_compile_s"] = median_seconds(
-            lambda: _lm_residuals(th, gmap, train, cfg), args.repeats)
-        if "reverse" in which:
+            lambda: _lm_residuals(th, gmap, train, cfg), args.repeats, f"{name}/forward")
+        inexact = cfg.jacobian_shared_seeds or cfg.jacobian_substeps
+        if "reverse" in which and not inexact:  # the Jacobian options do not touch the reverse pass
             row["reverse_s"], row["reverse_compile_s"] = median_seconds(
-                lambda: _loss_and_grad(th, gmap, train, cfg, None), args.repeats)
+                lambda: _loss_and_grad(th, gmap, train, cfg, None), args.repeats, f"{name}/reverse")
             row["reverse_over_forward"] = row["reverse_s"] / row["forward_s"]
-        if "jacfwd" in which:
-            row["jacfwd_s"], row["jacfwd_compile_s"] = median_seconds(
-                lambda: _lm_jacobian(th, gmap, train, cfg), args.repeats)
-            row["jacfwd_over_forward"] = row["jacfwd_s"] / row["forward_s"]
+        if "jacfwd" in which:  # an inexact Jacobian (only LM's steering) is not the true derivative's cost
+            key = "lm_jacobian" if inexact else "jacfwd"
+            row[f"{key}_s"], row[f"{key}_compile_s"] = median_seconds(
+                lambda: _lm_jacobian(th, gmap, train, cfg), args.repeats, f"{name}/{key}")
+            row[f"{key}_over_forward"] = row[f"{key}_s"] / row["forward_s"]
         fns = _jitted(_options(cfg))
         if "split" in which and n_dev > 1:
             row["split_s"], row["split_compile_s"] = median_seconds(

@@ -2,7 +2,7 @@
 
     python experiments/tune_compare.py [--json] [--budget-s 240] [--check-every 5]
         [--methods lm,lm_check2,lm_exact,adam,cma] [--lm-options damping0=1.0,max_broyden=2]
-        [--layout tree|vec|vec_opts] [--host-devices 1,2]
+        [--layout tree|vec|vec_opts] [--host-devices 1,2] [--loss-options unroll_substeps=10] [--sizes 8,20]
 
 One process, one scenario batch (experiments/scenarios/table10.toml on the
 nominal paper vehicle: 5 deg pitch, 5 deg yaw and both, sensors on, 5 % band,
@@ -11,7 +11,11 @@ search differs.  The loss is the sum of squares of the residual vector
 (jaxauv.tune.case_residuals): Levenberg-Marquardt works on the residuals
 themselves (Jacobian by forward mode, Broyden-updated between true ones;
 ``lm_exact`` recomputes it after every accepted step, the solver before
-the updates; ``lm_check2`` is ``lm`` with its hard check after every second step), Adam on the gradient of their sum of
+the updates; ``lm_check2`` is ``lm`` with its hard check after every second step; ``lm_shared``,
+``lm_coarse`` and ``lm_shared_coarse`` are ``lm_check2`` steered by an inexact Jacobian: members that
+differ only in their noise seed share one (``LossConfig.jacobian_shared_seeds``) and / or the
+Jacobian's rollouts take 5 plant substeps per period instead of 10 (``jacobian_substeps = 5``); the
+trials that accept or reject a step and the hard check are the exact ones), Adam on the gradient of their sum of
 squares (reverse mode), CMA-ES on the same sum of squares, so "CMA-ES on the
 scalarised residual loss" is the ``cma`` entry.  Two problems: the 8 pitch and
 yaw gains free, then all 20 (the 12 others only act through the coupling).
@@ -20,6 +24,8 @@ compilation is done before its clock starts (printed separately).  "To
 target" means the hard check (hard logic, quantised sensors, step_info on the
 true state) meets every target of the batch; the check's rollouts are counted.
 A method that does not reach the target within the budget reports null.
+``--loss-options KEY=VALUE,...`` sets LossConfig fields for every method alike (e.g.
+``unroll_substeps=10``: the plant's substep loop unrolled in every rollout of the loss).
 
 ``--host-devices 1,2`` runs every method once per device count: with 2, the
 Jacobian's tangents (LM) and the population (CMA-ES) are split over two XLA
@@ -134,6 +140,10 @@ def _summary(r, forward_s, members):
             "improved_on_start": r.improved, "final": final_metrics(r.report)}
 
 
+INEXACT = {"lm_shared": dict(jacobian_shared_seeds=True), "lm_coarse": dict(jacobian_substeps=5),
+           "lm_shared_coarse": dict(jacobian_shared_seeds=True, jacobian_substeps=5)}
+"""The inexact-Jacobian LM entries: LossConfig fields over the race's loss (only the Jacobian moves)."""
+
 LM_OPTIONS = None
 """The LMOptions of the lm and lm_check2 entries (None: lm_tune's own); set by --lm-options."""
 
@@ -152,6 +162,22 @@ def parse_lm_options(text: str):
         overrides[key] = value.lower() == "true" if value.lower() in ("true", "false") else (
             int(value) if key == "max_broyden" else float(value))
     return lm_tune_options(**overrides)
+
+
+def parse_loss_options(text: str) -> dict:
+    """``"unroll_substeps=10,skip_far=true"`` -> LossConfig field overrides (ints, floats, booleans)."""
+    from jaxauv.tune import LossConfig
+
+    fields = {f.name for f in dataclasses.fields(LossConfig)}
+    out = {}
+    for item in filter(None, (x.strip() for x in text.split(","))):
+        key, _, value = item.partition("=")
+        if key not in fields or not value:
+            raise ValueError(f"{item!r}: expected KEY=VALUE with KEY a LossConfig field")
+        low = value.lower()
+        out[key] = (low == "true" if low in ("true", "false") else
+                    int(value) if value.lstrip("-").isdigit() else float(value) if low[:1].isdigit() else value)
+    return out
 
 
 def run(axes, spec, hand, budget, check_every, popsize, methods, devices=(1,)):
@@ -184,6 +210,11 @@ def _race(gmap, train, verify_batch, theta0, cfg, budget, check_every, popsize, 
         t = time.perf_counter()
         jax.block_until_ready(_lm_jacobian(theta0, gmap, train, cfg))
         compile_s["lm" + tag] = time.perf_counter() - t
+    for name in INEXACT:
+        if name in methods and not tag:  # the inexact Jacobians run on one device
+            t = time.perf_counter()
+            jax.block_until_ready(_lm_jacobian(theta0, gmap, train, dataclasses.replace(cfg, **INEXACT[name])))
+            compile_s[name] = time.perf_counter() - t
     if "adam" in methods and not tag:  # the reverse pass is not split: one run of Adam is enough
         t = time.perf_counter()
         jax.block_until_ready(_loss_and_grad(theta0, gmap, train, cfg, None))
@@ -203,6 +234,11 @@ def _race(gmap, train, verify_batch, theta0, cfg, budget, check_every, popsize, 
     if "lm_check2" in methods:  # the same LM, its hard check after every second accepted step only
         results["lm_check2" + tag] = lm_tune(gmap, train, cfg, steps=1000, verify_batch=verify_batch, check_every=2,
                                        stop_at_target=True, max_seconds=budget, options=LM_OPTIONS)
+    for name, fields in INEXACT.items():  # lm_check2 steered by an inexact Jacobian; exact trials and checks
+        if name in methods and not tag:
+            results[name] = lm_tune(gmap, train, dataclasses.replace(cfg, **fields), steps=1000,
+                                    verify_batch=verify_batch, check_every=2, stop_at_target=True,
+                                    max_seconds=budget, options=LM_OPTIONS)
     if "lm_exact" in methods:  # the solver before Broyden updates: a true Jacobian after every accepted step
         results["lm_exact" + tag] = lm_tune(gmap, train, cfg, steps=1000, verify_batch=verify_batch, check_every=1,
                                       stop_at_target=True, max_seconds=budget,
@@ -226,7 +262,7 @@ def _report(gmap, train, summ, compile_s, cost, forward_s, lam, budget, cfg, spl
                and summ[n]["seconds_to_target"] is not None]
         return min(got)[1] if got else next((n for n in names if n in summ), None)
 
-    grads = [n for n in summ if n.split("/")[0] in ("lm", "lm_check2", "lm_exact", "adam")]
+    grads = [n for n in summ if n.split("/")[0] in ("lm", "lm_check2", "lm_exact", "adam", *INEXACT)]
     g, c = best(grads), best([n for n in summ if n.split("/")[0] == "cma"])
     pick = lambda name, key: None if name is None else summ[name][key]  # noqa: E731
     return {
@@ -244,7 +280,8 @@ def _report(gmap, train, summ, compile_s, cost, forward_s, lam, budget, cfg, spl
         "grad_seconds_total": pick(g, "seconds_total"), "baseline_seconds_total": pick(c, "seconds_total"),
         "grad_rollouts_total": pick(g, "rollouts_total"), "baseline_rollouts_total": pick(c, "rollouts_total"),
         "compile_seconds": compile_s, "budget_s": budget, "load_1min": os.getloadavg()[0],
-        "layout": {"vectorised": cfg.vectorised, "compiler_options": cfg.compiler_options},
+        "layout": {"vectorised": cfg.vectorised, "compiler_options": cfg.compiler_options,
+                   "unroll_substeps": cfg.unroll_substeps},
         "batch_members": train.size,
         "methods": summ, "derivative_cost": cost, "forward_seconds": forward_s,
         "split_derivative_cost": {str(n): v for n, v in split_costs.items()}, "host_devices": len(jax.devices()),
@@ -262,9 +299,12 @@ def main():
                     help="plant layout and compile options of every method's loss (LossConfig.vectorised, "
                          ".compiler_options; default: the tuning file's)")
     ap.add_argument("--methods", default="lm,adam,cma", help="comma-separated subset of lm, lm_check2 (LM, hard check every second step), "
-                    "lm_exact (LM without Broyden updates), adam, cma")
+                    "lm_exact (LM without Broyden updates), lm_shared, lm_coarse, lm_shared_coarse "
+                    "(lm_check2 on an inexact Jacobian), adam, cma")
     ap.add_argument("--lm-options", default="", help="LMOptions fields for lm and lm_check2 over lm_tune's own, "
                     "e.g. damping0=1.0,max_broyden=2,ratio_damping=false")
+    ap.add_argument("--sizes", default="8,20", help="the problems to race: 8 (pitch and yaw gains free), 20 (all)")
+    ap.add_argument("--loss-options", default="", help="LossConfig fields for every method, e.g. unroll_substeps=10")
     ap.add_argument("--host-devices", default="1", help="comma list of device counts to run every method on "
                     "(e.g. 1,2: LM's Jacobian and CMA-ES's population split over 2 XLA CPU devices)")
     args = ap.parse_args()
@@ -278,7 +318,7 @@ def main():
             LM_OPTIONS = parse_lm_options(args.lm_options)
         except ValueError as exc:
             ap.error(str(exc))
-    known = ("lm", "lm_check2", "lm_exact", "adam", "cma")
+    known = ("lm", "lm_check2", "lm_exact", "adam", "cma", *INEXACT)
     bad = [m for m in methods if m not in known]
     if bad or not methods:
         ap.error(f"--methods: unknown {bad or methods}; choose from {', '.join(known)}")
@@ -289,9 +329,18 @@ def main():
     if args.layout is not None:  # the same loss for every method: only its compiled layout moves
         spec = spec._replace(loss=dataclasses.replace(spec.loss, vectorised=args.layout != "tree",
                                                       compiler_options=args.layout == "vec_opts"))
+    if args.loss_options:
+        try:
+            spec = spec._replace(loss=dataclasses.replace(spec.loss, **parse_loss_options(args.loss_options)))
+        except (ValueError, TypeError) as exc:
+            ap.error(f"--loss-options: {exc}")
     hand = io.load_gains(HAND)
-    out = [run(("pitch", "yaw"), spec, hand, args.budget_s, args.check_every, args.popsize, methods, devices),
-           run(AXES, spec, hand, args.budget_s, args.check_every, args.popsize, methods, devices)]
+    problems = {8: ("pitch", "yaw"), 20: AXES}
+    sizes = [int(x) for x in args.sizes.split(",")]
+    if not sizes or any(n not in problems for n in sizes):
+        ap.error(f"--sizes: a comma list of 8 and 20, got {args.sizes!r}")
+    out = [run(problems[n], spec, hand, args.budget_s, args.check_every, args.popsize, methods, devices)
+           for n in sizes]
     if args.json:
         print(json.dumps(out, allow_nan=False))
         return
