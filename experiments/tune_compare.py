@@ -14,7 +14,8 @@ themselves (Jacobian by forward mode, Broyden-updated between true ones;
 the updates; ``lm_check2`` is ``lm`` with its hard check after every second step; ``lm_shared``,
 ``lm_coarse`` and ``lm_shared_coarse`` are ``lm_check2`` steered by an inexact Jacobian: members that
 differ only in their noise seed share one (``LossConfig.jacobian_shared_seeds``) and / or the
-Jacobian's rollouts take 5 plant substeps per period instead of 10 (``jacobian_substeps = 5``); the
+Jacobian's rollouts take 5 plant substeps per period instead of 10 (``jacobian_substeps = 5``;
+``lm_coarse2``, ``lm_coarse1``: 2 and 1, RK4 steps of 0.05 and 0.1 s, within the pump lag's limit); the
 trials that accept or reject a step and the hard check are the exact ones), Adam on the gradient of their sum of
 squares (reverse mode), CMA-ES on the same sum of squares, so "CMA-ES on the
 scalarised residual loss" is the ``cma`` entry.  Two problems: the 8 pitch and
@@ -141,7 +142,8 @@ def _summary(r, forward_s, members):
 
 
 INEXACT = {"lm_shared": dict(jacobian_shared_seeds=True), "lm_coarse": dict(jacobian_substeps=5),
-           "lm_shared_coarse": dict(jacobian_shared_seeds=True, jacobian_substeps=5)}
+           "lm_shared_coarse": dict(jacobian_shared_seeds=True, jacobian_substeps=5),
+           "lm_coarse2": dict(jacobian_substeps=2), "lm_coarse1": dict(jacobian_substeps=1)}
 """The inexact-Jacobian LM entries: LossConfig fields over the race's loss (only the Jacobian moves)."""
 
 LM_OPTIONS = None
@@ -299,7 +301,7 @@ def main():
                     help="plant layout and compile options of every method's loss (LossConfig.vectorised, "
                          ".compiler_options; default: the tuning file's)")
     ap.add_argument("--methods", default="lm,adam,cma", help="comma-separated subset of lm, lm_check2 (LM, hard check every second step), "
-                    "lm_exact (LM without Broyden updates), lm_shared, lm_coarse, lm_shared_coarse "
+                    "lm_exact (LM without Broyden updates), lm_shared, lm_coarse, lm_shared_coarse, lm_coarse2, lm_coarse1 "
                     "(lm_check2 on an inexact Jacobian), adam, cma")
     ap.add_argument("--lm-options", default="", help="LMOptions fields for lm and lm_check2 over lm_tune's own, "
                     "e.g. damping0=1.0,max_broyden=2,ratio_damping=false")

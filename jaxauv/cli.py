@@ -213,7 +213,7 @@ def cmd_tune(args):
     from . import io, plotting
     from .pid import check_filter
     from .simulate import simulate
-    from .tune import LM_CHECK_EVERY, cma_tune, lm_tune, problem_from_spec, tune
+    from .tune import LM_CHECK_EVERY, cma_tune, lm_default_config, lm_tune, problem_from_spec, tune
 
     if args.resume and not args.checkpoint:
         raise io.ConfigError("--resume: needs --checkpoint F.npz (the file to resume from)")
@@ -232,7 +232,8 @@ def cmd_tune(args):
         if spec.loss.aggregate != "mean":
             raise io.ConfigError(f"{args.scenario}: [tuning] aggregate: the lm method needs \"mean\" "
                                  f"(got {spec.loss.aggregate!r}); use --method adam or cma")
-        result = lm_tune(gmap, train, spec.loss, steps=steps, verify_batch=verify_batch, check_every=LM_CHECK_EVERY,
+        loss = lm_default_config(spec.loss, train)  # the Jacobian's rollouts coarser; trials and checks exact
+        result = lm_tune(gmap, train, loss, steps=steps, verify_batch=verify_batch, check_every=LM_CHECK_EVERY,
                          stop_at_target=spec.stop_at_target, progress=_Progress(steps))
     elif method == "cma":
         lam = 4 + int(3 * math.log(gmap.size))

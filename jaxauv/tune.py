@@ -54,6 +54,11 @@ DEFAULT_BAND_PCT = 2.0
 LM_CHECK_EVERY = 2
 """Accepted Levenberg-Marquardt steps between hard checks in ``jaxauv tune``: every second step was
 faster to target than every step in each race measured (docs/model.md §13); the last point is checked anyway."""
+LM_JACOBIAN_SUBSTEPS = 1
+"""Plant substeps per control period of the Jacobian's rollouts in ``jaxauv tune --method lm``
+(:attr:`LossConfig.jacobian_substeps`, more where the pump lag's RK4 limit needs them,
+:func:`lm_default_config`): at 20 gains on the tune_compare batch the same 10 steps and 3
+Jacobians as the exact Jacobian and 2.4x sooner to target (8 gains: 1.3x; docs/model.md §13)."""
 PUMP_WINDOW_S = 20.0
 """Pump activity is measured over the last this many seconds of a run [s]."""
 HOLD_SCALE = (0.01, 0.005, 0.005, math.radians(0.5), math.radians(0.5))
@@ -576,6 +581,21 @@ def jacobian_plan(batch, cfg: LossConfig):
                              f"step is beyond the pump lag's stability limit ({RK4_STABLE:g} x "
                              f"{float(np.min(tau)):g} s)")
     return tuple(reps), tuple(owner), int(substeps)
+
+
+def lm_default_config(cfg: LossConfig, batch) -> LossConfig:
+    """``cfg`` with the Jacobian's rollouts at :data:`LM_JACOBIAN_SUBSTEPS` substeps per period, or at the
+    fewest the pump lag's RK4 limit allows on every member (``cfg`` itself where that is the scenario's own)."""
+    from .io import RK4_STABLE
+    parts = batch.parts if isinstance(batch, Batches) else (batch,)
+    need = LM_JACOBIAN_SUBSTEPS
+    for b in parts:
+        period = float(np.max(np.asarray(b.scenarios.dt))) * b.scenarios.substeps
+        tau = float(np.min(np.asarray(b.vehicles.pumps.time_constant)))
+        need = max(need, math.ceil(period / (RK4_STABLE * tau) - 1e-9))
+    if need >= min(b.scenarios.substeps for b in parts):
+        return cfg
+    return dataclasses.replace(cfg, jacobian_substeps=need)
 
 
 def _plan_batch(batch: Batch, plan) -> Batch:

@@ -659,6 +659,13 @@ def test_inexact_jacobians_for_lm_against_the_exact_one():
         jacobian_plan(fast_pumps, coarse)
     with pytest.raises(ValueError, match="unroll_substeps"):
         LossConfig(unroll_substeps=0)
+    # jaxauv tune's LM default: one RK4 step per 0.1 s period where the 0.2 s pump lag allows it, the
+    # fewest stable ones for a 5 ms lag (0.1 / (2.78 x 0.005) = 7.2 -> 8), the file's own when no fewer are
+    from jaxauv.tune import lm_default_config
+    assert lm_default_config(cfg, batch).jacobian_substeps == 1
+    assert lm_default_config(cfg, Batches(parts=(batch, fast_pumps))).jacobian_substeps == 8
+    one = dataclasses.replace(batch, scenarios=dataclasses.replace(batch.scenarios, substeps=1))
+    assert lm_default_config(cfg, one) is cfg
 
     # two Jacobian compiles (each a minute on the 2 cores): the exact one and the shared one
     r0, j0 = (np.asarray(x, np.float64) for x in _lm_jacobian(th, gmap, batch, cfg))
