@@ -13,7 +13,8 @@ loss (``before``: the tree carry and the wall contact computed every period;
 plant layout, ``vectorised=True``; ``noremat``: ``after`` without the
 checkpointed tick, ``checkpoint_ticks=False``; ``unrolled`` / ``unroll2``: ``after`` with the plant's 10 substeps
 per tick unrolled fully / by 2, ``unroll_substeps``; ``shared``, ``coarse5``, ``shared_coarse5``: the
-inexact Jacobians LM may steer with, ``jacobian_shared_seeds`` and ``jacobian_substeps = 5``, whose
+inexact Jacobians LM may steer with, ``jacobian_shared_seeds`` and ``jacobian_substeps = 5``
+(``coarse1``: 1, what ``jaxauv tune --method lm`` uses), whose
 cost is reported as ``lm_jacobian_s``, not as the true ``jacfwd_s``) it times the forward
 residuals, value_and_grad of the summed loss (reverse) and the jacfwd of the
 residuals (forward mode over the free log-gains): medians of repeated calls
@@ -68,7 +69,8 @@ LAYOUTS = {"before": dict(skip_far=False, flat_carry=False), "wall": dict(skip_f
            # inexact Jacobians for LM (LossConfig.jacobian_*): their cost is reported as lm_jacobian_s, never as jacfwd_s
            "shared": dict(skip_far=True, flat_carry=True, jacobian_shared_seeds=True),
            "coarse5": dict(skip_far=True, flat_carry=True, jacobian_substeps=5),
-           "shared_coarse5": dict(skip_far=True, flat_carry=True, jacobian_shared_seeds=True, jacobian_substeps=5)}
+           "shared_coarse5": dict(skip_far=True, flat_carry=True, jacobian_shared_seeds=True, jacobian_substeps=5),
+           "coarse1": dict(skip_far=True, flat_carry=True, jacobian_substeps=1)}  # jaxauv tune's LM default
 
 
 def median_seconds(fn, repeats, label=""):
