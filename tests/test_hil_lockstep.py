@@ -44,7 +44,7 @@ def _run(due, world, mode, tmp_path, **options):
     finally:
         link.close()
     due.event("disconnected", 10)
-    assert code == 0, loop.transitions
+    assert code == 0, (loop.transitions, due.log[start:][-12:])
     ticks = [o for o in due.log[start:] if "tick" in o]
     eta = np.array([o["eta"] for o in ticks if o["tick"] < H.SCENARIO_TICKS])
     assert [o["tick"] for o in ticks[:H.SCENARIO_TICKS]] == list(range(H.SCENARIO_TICKS))

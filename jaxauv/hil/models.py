@@ -127,6 +127,15 @@ class World:
             rate = jnp.full((5,), jnp.nan, self.dtype)
         return _control(params, state, jnp.asarray(setpoint, self.dtype), measurement, jnp.asarray(rate, self.dtype))
 
+    def warm_controller(self, controller):
+        """Compile ``controller``'s step now: a GAINS_SET with other static options (the rate axes) is a
+        new program, and compiling it inside the first armed period made the emulated Due miss its own
+        command timeout (the firmware has nothing to compile).  Called while the Due is disarmed."""
+        state = self.controller_state_for(controller)
+        rate = jnp.zeros((5,), self.dtype) if controller.uses_rate else None
+        jax.block_until_ready(self.control(state, self.setpoint(0), perfect_measurement(self.plant0),
+                                           controller=controller, rate=rate))
+
     def controller_state_for(self, controller):
         """A controller's state at the scenario's start (a rate axis's filtered rate at 0)."""
         return controller_init(controller, perfect_measurement(self.plant0))

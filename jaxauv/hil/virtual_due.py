@@ -193,6 +193,7 @@ class Firmware:
                 self.gains = P.GainsSet(**{f.name: getattr(msg, f.name)
                                            for f in M.BY_NAME["GAINS_SET"].fields})
                 self.controller = self.world.controller_from_message(self.gains)
+                self.world.warm_controller(self.controller)  # disarmed: no deadline is running yet
                 replies.append(self._gains_ack())
         elif isinstance(msg, P.GainsGet):
             replies += [self._gains_ack(), self.status(decoder)]
