@@ -352,16 +352,25 @@ def test_hold_keys_load_in_si_and_the_hardware_paths_refuse_them(tmp_path):
         World(vehicle, recommended_gains(), scen, seed, where=str(f))
 
 
-def test_the_shipped_quiet_scenario_is_the_documented_hold_configuration():
-    """jaxauv/data/table4_set1_quiet.toml carries the hold configuration docs/model.md §13 measured
-    (tune_targets.py --hold with these values): the same numbers in SI, and Table IV set 1 otherwise."""
+@pytest.mark.parametrize("name", ["table4_set1", "table4_set2"])
+def test_the_shipped_quiet_scenario_is_the_documented_hold_configuration(name):
+    """jaxauv/data/table4_set{1,2}_quiet.toml carry the hold configuration docs/model.md §13 measured
+    (tune_targets.py --hold with these values, both sets): the same numbers in SI, and the Table IV
+    set otherwise (its setpoint, current and sensors)."""
+    import dataclasses
     from importlib import resources
 
     from jaxauv.io import load_scenario
 
-    _, quiet = load_scenario(str(resources.files("jaxauv") / "data" / "table4_set1_quiet.toml"))
-    _, plain = load_scenario(str(resources.files("jaxauv") / "data" / "table4_set1.toml"))
+    _, quiet = load_scenario(str(resources.files("jaxauv") / "data" / f"{name}_quiet.toml"))
+    _, plain = load_scenario(str(resources.files("jaxauv") / "data" / f"{name}.toml"))
     np.testing.assert_array_equal(np.asarray(quiet.setpoint), np.asarray(plain.setpoint))
+    np.testing.assert_array_equal(np.asarray(quiet.current), np.asarray(plain.current))
+    same = dataclasses.replace(quiet, hold=None, command_filter=plain.command_filter,
+                               derivative_from_rate=plain.derivative_from_rate)
+    assert jax.tree.structure(same) == jax.tree.structure(plain)
+    assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in
+               zip(jax.tree.leaves(same), jax.tree.leaves(plain)))
     assert plain.hold is None and quiet.derivative_from_rate == (False, True, False, True, True)
     np.testing.assert_allclose(np.asarray(quiet.command_filter), [1.0, 0.1, 0.1, 0.1, 0.1])
     h = quiet.hold
