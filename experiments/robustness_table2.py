@@ -35,10 +35,11 @@ def main(argv=None):
     p.add_argument("--duration", type=float, default=None, help="shorten the 60 s runs (for a quick look)")
     p.add_argument("--scheduler", default=None)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--host-devices", type=int, default=1, help="XLA CPU devices in-process (default 1)")
     args = p.parse_args(argv)
     if not args.scheduler:
         from jaxauv.robustness.cli import _host_devices
-        _host_devices()
+        _host_devices(args.host_devices)
 
     import jaxauv
     from jaxauv.robustness import report

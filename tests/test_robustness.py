@@ -133,6 +133,10 @@ def test_cli_bad_spread_exits_2_with_one_line(tmp_path, capsys, monkeypatch):
     u.write_text("[sensors.sonar_noise_m]\ndistribution = 'uniform'\nlow = 0.001\nhigh = 0.002\n")
     code = cli.main(["robustness", "--scenario", str(s), "--spread", str(u), "--samples", "4", "--out", str(out)])
     assert code == 2 and "[sensors] enabled = false" in capsys.readouterr().err and not out.exists()
+    code = cli.main(["robustness", "--scenario", str(s), "--spread", str(u), "--samples", "4", "--out", str(out),
+                     "--host-devices", "0"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and err == ["jaxauv: error: --host-devices: expected an integer >= 1, got 0"] and not out.exists()
 
 
 def test_transforms_are_the_inverse_cdfs():

@@ -25,13 +25,20 @@ def register(sub) -> None:
                    help="take the starts from the first P Monte Carlo runs (default 32; they count as its rollouts)")
     s.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--host-devices", type=int, default=1,
+                   help="XLA CPU devices for the in-process engine, one chunk each at a time (default 1: two "
+                        "measured no faster on the 2-core machine, docs/model.md section 16)")
     s.set_defaults(handler=cmd_robustness)
 
 
-def _host_devices():
-    """On a CPU, one XLA device per core unless the user chose (before the backend starts)."""
+def _host_devices(n: int):
+    """On a CPU, ``n`` XLA devices for the in-process engine (before the backend starts; a count the
+    user set in XLA_FLAGS wins)."""
     from .._util import request_host_devices
-    request_host_devices(os.cpu_count() or 1)
+    if n < 1:
+        from ..io import ConfigError
+        raise ConfigError(f"--host-devices: expected an integer >= 1, got {n}")
+    request_host_devices(n)
 
 
 def cmd_robustness(args) -> None:
@@ -42,7 +49,7 @@ def cmd_robustness(args) -> None:
     from .study import run_study, spec_from_files
 
     if not args.scheduler:
-        _host_devices()  # before anything starts the XLA backend (loading the scenario does)
+        _host_devices(args.host_devices)  # before anything starts the XLA backend (loading the scenario does)
     if args.samples < 1:
         raise ConfigError(f"--samples: expected an integer >= 1, got {args.samples}")
     if args.chunk < 1:

@@ -7,8 +7,9 @@ shared file system).
 
 * :class:`InProcess` (no ``--scheduler``): one thread per local XLA device,
   each taking the next chunk; nothing to start.  On a CPU the device count is
-  ``--xla_force_host_platform_device_count`` (the CLI sets it to the core
-  count when it is not set).
+  ``--xla_force_host_platform_device_count`` (the CLI's ``--host-devices``,
+  default 1: on the 2-core machine two devices ran no faster than one, whose
+  XLA program already keeps about 1.35 cores busy).
 * :class:`Dask` (``--scheduler local:W``): a ``distributed.LocalCluster`` of W
   single-threaded worker processes; ``--scheduler tcp://HOST:8786``: a running
   cluster (``dask scheduler`` on one machine, ``dask worker tcp://HOST:8786
