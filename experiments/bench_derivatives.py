@@ -37,19 +37,10 @@ import sys
 import re
 import time
 
+from jaxauv._util import host_devices_arg, request_host_devices  # noqa: E402  (starts no backend)
 
-def _host_devices(argv) -> int:
-    """--host-devices must act before jax is imported (XLA reads XLA_FLAGS once)."""
-    for i, a in enumerate(argv):
-        if a.startswith("--host-devices"):
-            return int(a.split("=", 1)[1] if "=" in a else argv[i + 1])
-    return 1  # one device unless asked: the single-device rows are then as before
-
-
-_N_HOST = _host_devices(sys.argv[1:])
-if _N_HOST > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               f" --xla_force_host_platform_device_count={_N_HOST}").strip()
+_N_HOST = host_devices_arg(sys.argv[1:], default=1)
+request_host_devices(_N_HOST)  # --host-devices must act before the backend starts (XLA reads XLA_FLAGS once)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
