@@ -9,6 +9,10 @@ from __future__ import annotations
 
 import jax
 
+#: RK4 is stable on a first-order lag for dt up to 2.785 time constants (its real-axis limit); a pump lag
+#: shorter than dt / RK4_STABLE makes the run non-finite (measured: 0.004 s runs at dt 0.01 s, 0.0035 s does not).
+RK4_STABLE = 2.78
+
 
 def _axpy(a, x, y):
     return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)

@@ -17,6 +17,7 @@ import numpy as np
 
 from ._atomic import atomic_write  # noqa: F401  (re-exported: io.atomic_write)
 from ._util import as_float, decimal_period
+from .integrator import RK4_STABLE  # noqa: F401  (io.RK4_STABLE: the limit the file checks name)
 from .jets import AXES
 from .pid import Gains
 from .simulate import Scenario, make_scenario
@@ -65,9 +66,6 @@ PLAUSIBLE = {("vehicle", "mass_kg"): (0.1, 1000.0), ("vehicle", "length_m"): (0.
              ("simulation", "duration_s"): (0.0, 86400.0),
              ("simulation", "dt_s"): (1e-5, 1.0), ("simulation", "control_period_s"): (1e-4, 10.0)}
 PIPE_LENGTHS = 4.0
-#: RK4 is stable on a first-order lag for dt up to 2.785 time constants (its real-axis limit); a pump lag
-#: shorter than dt_s / RK4_STABLE makes the run non-finite (measured: 0.004 s runs at dt 0.01 s, 0.0035 s does not).
-RK4_STABLE = 2.78
 _UNIT_SUFFIXES = ("_mps2", "_kg", "_m", "_m2", "_m3", "_mps", "_dps", "_deg", "_rad", "_s", "_ms", "_min", "_lps",
                   "_kgpm3", "_kgm2", "_mm", "_cm", "_ft", "_kn", "_h", "_lpm", "_m3ps")
 _CHOICES = {"logic": ("hard", "smooth"), "mixer": ("clip", "desaturate"), "actuation": ("thrust", "flow"),

@@ -188,7 +188,7 @@ class LossConfig:
     jacobian_substeps: int = 0
     """Levenberg-Marquardt only: the Jacobian's rollouts take this many plant substeps per
     control period (a coarser RK4 step, the period unchanged; 0: the scenario's own).  Checked
-    against the pump lag's RK4 stability limit (``io.RK4_STABLE``) [-]."""
+    against the pump lag's RK4 stability limit (``integrator.RK4_STABLE``) [-]."""
 
     def __post_init__(self):
         for k in ("unroll_substeps", "jacobian_substeps"):
@@ -573,7 +573,7 @@ def jacobian_plan(batch, cfg: LossConfig):
         reps, owner = list(range(batch.size)), list(range(batch.size))
     substeps = cfg.jacobian_substeps or batch.scenarios.substeps
     if cfg.jacobian_substeps:
-        from .io import RK4_STABLE
+        from .integrator import RK4_STABLE
         period = np.asarray(batch.scenarios.dt) * batch.scenarios.substeps
         tau = np.asarray(batch.vehicles.pumps.time_constant)
         if np.any(period / substeps > RK4_STABLE * tau):
@@ -586,7 +586,7 @@ def jacobian_plan(batch, cfg: LossConfig):
 def lm_default_config(cfg: LossConfig, batch) -> LossConfig:
     """``cfg`` with the Jacobian's rollouts at :data:`LM_JACOBIAN_SUBSTEPS` substeps per period, or at the
     fewest the pump lag's RK4 limit allows on every member (``cfg`` itself where that is the scenario's own)."""
-    from .io import RK4_STABLE
+    from .integrator import RK4_STABLE
     parts = batch.parts if isinstance(batch, Batches) else (batch,)
     need = LM_JACOBIAN_SUBSTEPS
     for b in parts:

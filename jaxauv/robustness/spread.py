@@ -311,7 +311,7 @@ def support(q: Quantity) -> tuple[np.ndarray, np.ndarray]:
 
 def check_for_scenario(spread: Spread, scenario, scenario_path) -> None:
     """What a spread may reach depends on the scenario too: a pump lag the plant step must resolve."""
-    from ..io import RK4_STABLE
+    from ..integrator import RK4_STABLE
 
     q = spread.quantity("vehicle.pump_time_constant_s")
     dt = float(np.asarray(scenario.dt))
