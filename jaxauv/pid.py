@@ -128,18 +128,13 @@ def pid_step(gains: Gains, state: PIDState, error, derivative_input, period, lim
         d_path = jnp.where(rate_mask, gains.D * (state.filter + gains.N * period * diff), d_path)
     if form not in ("parallel", "ideal"):
         raise ValueError(f"controller.form must be 'parallel' or 'ideal', got {form!r}")
-    integrator = state.integrator
-    if scale is None:
-        if form == "parallel":
-            raw = gains.P * error + integrator + d_path
-        else:
-            raw = gains.P * (error + integrator + d_path)
-    else:
+    p_in = error if p_error is None else p_error
+    if scale is not None:
         d_path = scale * d_path
-        if form == "parallel":
-            raw = gains.P * p_error + integrator + d_path
-        else:
-            raw = gains.P * (p_error + integrator + d_path)
+    if form == "parallel":
+        raw = gains.P * p_in + state.integrator + d_path
+    else:
+        raw = gains.P * (p_in + state.integrator + d_path)
     if smooth_eps is None:
         u = jnp.clip(raw, -limit, limit)
     else:
@@ -154,7 +149,7 @@ def pid_step(gains: Gains, state: PIDState, error, derivative_input, period, lim
     new_filter = state.filter + gains.N * period * diff
     if angular is not None:
         new_filter = jnp.where(angular, wrap_angle(new_filter), new_filter)
-    new = PIDState(integrator=integrator + integrand, filter=new_filter)
+    new = PIDState(integrator=state.integrator + integrand, filter=new_filter)
     return new, u
 
 
